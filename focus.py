@@ -1,0 +1,357 @@
+"""FOCUS behaviour learning: the paper's contribution (Sections 3.2-3.3, Eq. 2-5, Algorithm 1 lines 8-16).
+
+    Eq. 2   preference policy   u ~ pi_phi1(s)        d independent Bernoullis, one per control unit
+            interaction policy  a ~ pi_phi2(s, u)     a Normal per action dimension
+    Eq. 3   L_div: actions on dimensions that a prompt selects should differ from the actions of
+            prompts that did not select them
+    Eq. 4   L_cst: actions on dimensions that neither prompt selects should agree
+    Eq. 5   actor  = L_div + L_cst - V^lambda - eta * H(a | s, sg(u)),   critic = 1/2 (v - sg(V^lambda))^2
+
+Imagination (Algorithm 1 lines 8-16): from posterior states of a replay batch, H steps; at each step
+N_c prompts, N_c actions and N_c next states in one batched call, and the candidate whose next state
+has the highest value becomes the trajectory's next state. Eq. 3-4 are computed at the first step only.
+
+Borrowed from DreamerV3: the two-hot critic on symlog returns with a slow EMA regulariser, the
+lambda-return, return normalisation by an EMA of the 5th-95th percentile range, backpropagation of
+the return through the learned dynamics (continuous actions), and the optimiser settings.
+"""
+import copy
+import math
+
+import torch
+import torch.nn as nn
+
+from world_model import TwoHotHead, mlp, symlog, twohot
+
+
+# ----------------------------------------------------------------------------------------------
+# The equations, as pure tensor functions
+# ----------------------------------------------------------------------------------------------
+
+def normal_kl(mean1, std1, mean2, std2):
+    """Closed-form KL(N(mean1, std1^2) || N(mean2, std2^2)) per dimension (elementwise)."""
+    return torch.log(std2 / std1) + (std1 ** 2 + (mean1 - mean2) ** 2) / (2 * std2 ** 2) - 0.5
+
+
+def diversity_loss(mean, std, u):  # Eq. 3
+    """L_div = sum_i [ - sum_n I(u_n^i = 1) sum_k I(u_k^i = 0) KL[pi(a_n^i | s, u_n) || sg(pi(a_k^i | s, u_k))] ]
+
+    mean, std, u: [N_c, B, D] (candidate n, batch, action dimension i). I(u = 1) is read as u and
+    I(u = 0) as 1 - u, so that with a straight-through u the gradient reaches the preference policy
+    (Section 3.3: "we do not stop the gradient at u_n"). The second distribution is detached (sg).
+    Summed over dimensions and (n, k) pairs, averaged over the batch.
+    """
+    # BEGIN ASSIGNMENT diversity_loss
+    # pairwise KL, first argument candidate n, second (detached) candidate k
+    kl = normal_kl(mean[:, None], std[:, None], mean[None].detach(), std[None].detach())  # [N_c, N_c, B, D]
+    selected_vs_not = u[:, None] * (1 - u[None])                                          # [N_c, N_c, B, D]
+    return -(selected_vs_not * kl).sum((0, 1, 3)).mean()
+    # END ASSIGNMENT diversity_loss
+
+
+def consistency_loss(mean, std, u):  # Eq. 4
+    """L_cst = sum_j [ sum_n I(u_n^j = 0) sum_k I(u_k^j = 0) KL[p(a_n^j | s, u_n) || sg(p(a_k^j | s, u_k))] ]
+
+    Same shapes and conventions as `diversity_loss`: dimensions that both prompts leave unselected
+    should get the same action distribution.
+    """
+    # BEGIN ASSIGNMENT consistency_loss
+    kl = normal_kl(mean[:, None], std[:, None], mean[None].detach(), std[None].detach())  # [N_c, N_c, B, D]
+    both_unselected = (1 - u[:, None]) * (1 - u[None])                                    # [N_c, N_c, B, D]
+    return (both_unselected * kl).sum((0, 1, 3)).mean()
+    # END ASSIGNMENT consistency_loss
+
+
+def lambda_return(reward, value, cont, gamma, lam):
+    """TD(lambda) return of an imagined trajectory (DreamerV3), the V^lambda of Eq. 5.
+
+        R_t = r_t + gamma * c_t * ((1 - lam) * v_{t+1} + lam * R_{t+1}),   R_H = v_H
+
+    reward, cont: [H, B] for the step t -> t+1; value: [H+1, B] = v(s_0 .. s_H). Returns [H, B].
+    """
+    # BEGIN ASSIGNMENT lambda_return
+    H = reward.shape[0]
+    R, out = value[H], []
+    for t in reversed(range(H)):
+        R = reward[t] + gamma * cont[t] * ((1 - lam) * value[t + 1] + lam * R)
+        out.append(R)
+    return torch.stack(out[::-1])                                      # [H, B]
+    # END ASSIGNMENT lambda_return
+
+
+def select_best(values):
+    """Algorithm 1 line 14: for each trajectory, the candidate whose next state has the highest value.
+
+    values: [N_c, B] -> index [B] into the candidate axis. The choice is not differentiated.
+    """
+    # BEGIN ASSIGNMENT select_best
+    return values.detach().argmax(0)
+    # END ASSIGNMENT select_best
+
+
+def take(x, index):
+    """x [N_c, B, ...], index [B] -> x[index[b], b] for every b: [B, ...]."""
+    return x[index, torch.arange(x.shape[1], device=x.device)]
+
+
+def straight_through_bernoulli(probs, generator=None):
+    """u ~ Bernoulli(probs) in value, with the gradient of probs: u + p - sg(p) (Section 3.3)."""
+    # BEGIN ASSIGNMENT straight_through
+    hard = (torch.rand(probs.shape, generator=generator, device=probs.device) < probs).to(probs.dtype)
+    return hard + probs - probs.detach()
+    # END ASSIGNMENT straight_through
+
+
+def gumbel_topk(logits, k, generator=None):
+    """Appendix C.7 ablation: exactly k units, chosen by Gumbel top-k over softmax(logits).
+
+    NOTE (not in the paper): the paper does not say how gradients pass; we use the same
+    straight-through trick as the Bernoulli prompt, with the softmax probabilities.
+    """
+    u = torch.rand(logits.shape, generator=generator, device=logits.device).clamp_(1e-20, 1.0)
+    index = (logits - torch.log(-torch.log(u))).topk(k, -1).indices   # [..., k]
+    hard = torch.zeros_like(logits).scatter_(-1, index, 1.0)
+    probs = logits.softmax(-1)
+    return hard + probs - probs.detach()
+
+
+class ReturnNorm(nn.Module):
+    """S = max(1, P95 - P5) of lambda-returns, each percentile tracked by an EMA (DreamerV3)."""
+
+    def __init__(self, decay=0.99):
+        super().__init__()
+        self.decay = decay
+        self.register_buffer("lo", torch.zeros(()))
+        self.register_buffer("hi", torch.zeros(()))
+
+    def update(self, ret):
+        q = torch.quantile(ret.detach().flatten().float(), torch.tensor([0.05, 0.95], device=ret.device))
+        self.lo.mul_(self.decay).add_((1 - self.decay) * q[0])
+        self.hi.mul_(self.decay).add_((1 - self.decay) * q[1])
+
+    def scale(self):
+        return torch.clamp(self.hi - self.lo, min=1.0)
+
+
+class frozen:
+    """Context manager: parameters of `modules` get no gradient (used while the actor imagines)."""
+
+    def __init__(self, *modules):
+        self.params = [p for m in modules for p in m.parameters()]
+
+    def __enter__(self):
+        self.old = [p.requires_grad for p in self.params]
+        for p in self.params:
+            p.requires_grad_(False)
+
+    def __exit__(self, *exc):
+        for p, old in zip(self.params, self.old):
+            p.requires_grad_(old)
+
+
+# ----------------------------------------------------------------------------------------------
+# The networks: pi_phi1, pi_phi2, v_psi
+# ----------------------------------------------------------------------------------------------
+
+class PreferencePolicy(nn.Module):
+    """pi_phi1(s): one Bernoulli logit per control unit (Eq. 2), plus optional prior logits."""
+
+    def __init__(self, feat_dim, control_units, action_dim, cfg, prior_logits=None):
+        super().__init__()
+        U = len(control_units)
+        self.net = mlp(feat_dim, cfg.hidden, cfg.mlp_layers, U)
+        # unit_to_dim[j, i] = 1 if action dimension i belongs to control unit j
+        unit_to_dim = torch.zeros(U, action_dim)
+        for j, dims in enumerate(control_units):
+            unit_to_dim[j, dims] = 1.0
+        self.register_buffer("unit_to_dim", unit_to_dim)               # [U, D]
+        prior = torch.zeros(U) if prior_logits is None else torch.as_tensor(prior_logits, dtype=torch.float32)
+        self.register_buffer("prior_logits", prior)                    # [U]
+        self.prompt = cfg.prompt
+        self.k = math.ceil(cfg.topk_frac * U)
+
+    def logits(self, feat):
+        return self.net(feat) + self.prior_logits                      # [..., U]
+
+    def sample(self, feat, generator=None):
+        """-> (u over action dims [..., D], u over units [..., U], Bernoulli probabilities [..., U])."""
+        logits = self.logits(feat)
+        probs = torch.sigmoid(logits)
+        if self.prompt == "gumbel_topk":
+            u_units = gumbel_topk(logits, self.k, generator)
+        else:
+            u_units = straight_through_bernoulli(probs, generator)
+        return u_units @ self.unit_to_dim, u_units, probs             # [..., U] @ [U, D] -> [..., D]
+
+
+class InteractionPolicy(nn.Module):
+    """pi_phi2(s, u): mean = tanh(.), std = 0.9 * sigmoid(. + 2) + 0.1, one Normal per dimension."""
+
+    def __init__(self, feat_dim, action_dim, cfg, use_prompt=True):
+        super().__init__()
+        self.use_prompt = use_prompt
+        self.net = mlp(feat_dim + (action_dim if use_prompt else 0), cfg.hidden, cfg.mlp_layers, 2 * action_dim)
+
+    def forward(self, feat, u=None):
+        x = torch.cat([feat, u], -1) if self.use_prompt else feat
+        mean, std = self.net(x).chunk(2, -1)
+        return torch.tanh(mean), (1.0 - 0.1) * torch.sigmoid(std + 2.0) + 0.1
+
+
+def sample_action(mean, std, generator=None):
+    """Reparameterised Normal sample (rsample), clipped to [-1, 1] as the environment does.
+
+    NOTE (not in the paper): the clip is straight-through, so that a sample just outside the box
+    still passes the gradient of the return to the mean and std.
+    """
+    a = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)
+    return a + (a.clamp(-1.0, 1.0) - a).detach()
+
+
+def normal_entropy(std):
+    """Entropy of a diagonal Normal, summed over the action dimensions: [..., D] -> [...]."""
+    return (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# The agent: imagination (Algorithm 1 lines 8-15) and the update (line 16, Eq. 5)
+# ----------------------------------------------------------------------------------------------
+
+class Focus(nn.Module):
+    def __init__(self, feat_dim, action_dim, control_units, cfg, prior_logits=None):
+        super().__init__()
+        self.cfg = cfg
+        self.action_dim = action_dim
+        self.use_prompt = cfg.preference == "on"
+        # NOTE (not in the paper): with the preference policy off this is DreamerV3's actor: no prompt, N_c = 1.
+        self.n_c = cfg.n_c if self.use_prompt else 1
+        self.preference = PreferencePolicy(feat_dim, control_units, action_dim, cfg, prior_logits)
+        self.actor = InteractionPolicy(feat_dim, action_dim, cfg, self.use_prompt)
+        self.critic = TwoHotHead(feat_dim, cfg.hidden, cfg.mlp_layers)
+        self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.retnorm = ReturnNorm(cfg.retnorm_decay)
+        actor_params = list(self.actor.parameters()) + (list(self.preference.parameters()) if self.use_prompt else [])
+        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, eps=cfg.ac_eps)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
+
+    # -- the pieces the planner uses too ---------------------------------------------------------
+    def prompt(self, feat, generator=None):
+        """u ~ pi_phi1(s), Eq. 2 (None when the preference policy is off)."""
+        if not self.use_prompt:
+            return None, None, None
+        return self.preference.sample(feat, generator)
+
+    def policy(self, feat, u):
+        """(mean, std) of pi_phi2(a | s, u), Eq. 2."""
+        return self.actor(feat, u)
+
+    def value(self, feat):
+        return self.critic.mean(feat)
+
+    # -- Algorithm 1, lines 8-15 -----------------------------------------------------------------
+    def imagine(self, wm, start, generator=None):
+        """Roll out H steps from start states [N, ...] with N_c candidates per step.
+
+        Returns a dict: feat [H+1, N, F], value [H+1, N], reward / cont / u [H, N, ...],
+        and the diversity / consistency losses of the first step.
+        """
+        H, N_c = self.cfg.horizon, self.n_c
+        state = start
+        feats, values, rewards, conts, prompts = [wm.rssm.feat(state)], [], [], [], []
+        values.append(self.value(feats[0]))
+        first = {}
+        for t in range(H):
+            feat = feats[-1].expand(N_c, *feats[-1].shape)             # [N_c, N, F]
+            u, u_units, probs = self.prompt(feat, generator)            # line 10: u [N_c, N, D]
+            mean, std = self.policy(feat, u)                            # line 11: [N_c, N, D]
+            action = sample_action(mean, std, generator)                # [N_c, N, D]
+            if t == 0:                                                  # line 13: first step only
+                first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
+            # line 12: N_c next states from one batched prior step
+            rep = {k: v.expand(N_c, *v.shape).flatten(0, 1) for k, v in state.items()}  # [N_c*N, ...]
+            nxt = wm.rssm.imagine_step(rep, action.flatten(0, 1), generator)
+            nxt = {k: v.unflatten(0, (N_c, -1)) for k, v in nxt.items()}              # [N_c, N, ...]
+            v_next = self.value(wm.rssm.feat(nxt))                      # [N_c, N]
+            best = select_best(v_next)                                  # line 14: [N]
+            state = {k: take(v, best) for k, v in nxt.items()}          # [N, ...]
+            feats.append(wm.rssm.feat(state))
+            values.append(take(v_next, best))
+            # NOTE (not in the paper): reward and continue are predicted for the chosen candidate
+            # only; the others' rewards are never used.
+            rewards.append(wm.reward.mean(feats[-1]))
+            conts.append(wm.cont_prob(feats[-1]))
+            prompts.append(None if u is None else take(u, best).detach())
+        traj = {"feat": torch.stack(feats), "value": torch.stack(values),
+                "reward": torch.stack(rewards), "cont": torch.stack(conts),
+                "u": None if prompts[0] is None else torch.stack(prompts)}
+        if self.use_prompt and N_c > 1:
+            traj["div"] = diversity_loss(first["mean"], first["std"], first["u"])   # Eq. 3
+            traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4
+        else:
+            traj["div"] = traj["cst"] = torch.zeros((), device=start["deter"].device)
+        traj["first"] = first
+        return traj
+
+    # -- Algorithm 1, line 16: Eq. 5 ---------------------------------------------------------------
+    def update(self, wm, post, generator=None):
+        """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...]."""
+        cfg = self.cfg
+        start = {k: v.detach().flatten(0, 1) for k, v in post.items()}  # [B*T, ...]
+        if 0 < cfg.imag_starts < start["deter"].shape[0]:
+            # NOTE (not in the paper): the tiny preset imagines from a random subset of the B*T states.
+            n = start["deter"].shape[0]
+            idx = torch.randperm(n, generator=generator, device=start["deter"].device)[:cfg.imag_starts]
+            start = {k: v[idx] for k, v in start.items()}
+
+        # ---- actor: L_div + L_cst - V^lambda / S - eta * H(a | s, sg(u)) --------------------------
+        with frozen(wm, self.critic):   # world model and critic are not trained by the actor loss
+            traj = self.imagine(wm, start, generator)
+            ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)  # [H, N]
+            # the entropy of a_t | s_t, sg(u_t): a second pass with the chosen prompt detached
+            _, std = self.policy(traj["feat"][:-1], traj["u"])                 # [H, N, D]
+            entropy = normal_entropy(std)                                      # [H, N]
+        # continue-weighting: step t counts only if the imagined episode has not ended before it
+        weight = torch.cumprod(torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]), 0).detach()
+        self.retnorm.update(ret)
+        S = self.retnorm.scale()
+        # NOTE (not in the paper): Eq. 5 sums over t; we average over t and N (DreamerV3), so the
+        # first-step L_div / L_cst enter once, each with its config weight.
+        actor_loss = ((weight * (-ret / S - cfg.eta * entropy)).mean()
+                      + cfg.div_scale * traj["div"] + cfg.cst_scale * traj["cst"])
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_params = [p for g in self.actor_opt.param_groups for p in g["params"]]
+        actor_grad = nn.utils.clip_grad_norm_(actor_params, cfg.ac_clip)
+        self.actor_opt.step()
+
+        # ---- critic: two-hot cross-entropy against sg(V^lambda) + slow-critic regulariser ---------
+        feat = traj["feat"][:-1].detach()                                      # [H, N, F]
+        target = ret.detach()
+        logp = self.critic.logits(feat).log_softmax(-1)                        # [H, N, 255]
+        with torch.no_grad():
+            slow_target = self.slow_critic.mean(feat)                          # [H, N]
+        nll = -(twohot(symlog(target), self.critic.bins) * logp).sum(-1)
+        reg = -(twohot(symlog(slow_target), self.critic.bins) * logp).sum(-1)
+        critic_loss = (weight * (nll + cfg.slow_critic_scale * reg)).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_grad = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.ac_clip)
+        self.critic_opt.step()
+        with torch.no_grad():   # slow critic <- EMA of the critic
+            for p_slow, p in zip(self.slow_critic.parameters(), self.critic.parameters()):
+                p_slow.lerp_(p, cfg.slow_critic_rate)
+
+        metrics = {
+            "actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
+            "L_div": traj["div"].item(), "L_cst": traj["cst"].item(),
+            "policy_entropy": entropy.mean().item(), "return_scale": S.item(),
+            "imag_return": ret.mean().item(), "imag_reward": traj["reward"].mean().item(),
+            "value_error": (traj["value"][:-1] - ret).abs().mean().item(),
+            "actor_grad_norm": actor_grad.item(), "critic_grad_norm": critic_grad.item(),
+        }
+        if self.use_prompt:
+            freq = traj["first"]["u_units"].detach().round().mean((0, 1))      # [U] selection frequency
+            metrics["prompt_density"] = freq.mean().item()
+            metrics["pref_freq"] = freq.tolist()
+            metrics["pref_prob"] = traj["first"]["probs"].detach().mean((0, 1)).tolist()
+        return metrics

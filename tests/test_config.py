@@ -1,0 +1,237 @@
+"""Tests for train.py's Config, presets and command line (parse_args / validate / save / load)."""
+
+import dataclasses
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import train
+from train import PRESETS, Config, load_config, parse_args, parse_prior_logits, save_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def parse_exit(argv, capsys):
+    """Parse argv expecting a parser.error; return the stderr message."""
+    with pytest.raises(SystemExit) as e:
+        parse_args(argv)
+    assert e.value.code == 2
+    return capsys.readouterr().err
+
+
+# ---- defaults and presets -------------------------------------------------------------------
+
+def test_defaults_are_tiny_preset():
+    assert PRESETS["tiny"] == {}
+    assert Config() == Config(**PRESETS["tiny"])
+    cfg, args = parse_args([])
+    cfg_tiny, _ = parse_args(["--config", "tiny"])
+    # logdir is filled in with the date-time, so compare everything else.
+    assert dataclasses.replace(cfg, logdir="") == Config()
+    assert dataclasses.replace(cfg_tiny, logdir="") == Config()
+    assert re.fullmatch(r"runs/humanoid_walk/\d{8}-\d{6}", Path(cfg.logdir).as_posix())
+    assert args.resume is None and args.eval is None
+    # a few tiny values the brief fixes
+    assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 16.0, 128, 4, 64)
+    assert cfg.gamma == pytest.approx(1 - 1 / 333)
+
+
+def test_paper_preset():
+    cfg, _ = parse_args(["--config", "paper"])
+    expected = dict(steps=8_000_000, prefill=5_000, obs="pixels", train_ratio=256.0, batch_size=16,
+                    batch_length=64, deter=512, hidden=512, stoch_groups=32, stoch_classes=32, mlp_layers=2,
+                    cnn_depth=32, imag_starts=0, replay_capacity=1_000_000, eval_every=100_000,
+                    eval_episodes=10, log_every=10_000)
+    assert {k: getattr(cfg, k) for k in expected} == expected
+    assert set(PRESETS["paper"]) <= {f.name for f in dataclasses.fields(Config)}
+    assert cfg.n_c == Config().n_c  # fields the preset does not name keep the defaults
+
+
+def test_flag_overrides_preset_in_any_order():
+    for argv in (["--config", "paper", "--deter", "64", "--steps", "1000", "--prefill", "0"],
+                 ["--deter", "64", "--steps", "1000", "--prefill", "0", "--config", "paper"]):
+        cfg, _ = parse_args(argv)
+        assert cfg.deter == 64 and cfg.steps == 1000 and cfg.prefill == 0
+        assert cfg.hidden == 512 and cfg.obs == "pixels"  # still the preset's
+
+
+@pytest.mark.parametrize("text,value", [("true", True), ("True", True), ("1", True), ("yes", True), ("YES", True),
+                                        ("false", False), ("FALSE", False), ("0", False), ("no", False)])
+def test_bool_flags(text, value):
+    cfg, _ = parse_args(["--compile", text, "--smc_resample", text])
+    assert cfg.compile is value and cfg.smc_resample is value
+
+
+def test_bad_bool_exits_2(capsys):
+    err = parse_exit(["--smc_loglik", "maybe"], capsys)
+    assert "--smc_loglik" in err and "maybe" in err
+
+
+def test_every_field_is_a_flag(tmp_path):
+    """Give every Config field a non-default value on the command line; each must land in the Config."""
+    strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
+                   preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi")
+    argv, want = [], {}
+    for f in dataclasses.fields(Config):
+        if f.type is bool:
+            v = not f.default
+            argv += [f"--{f.name}", str(v).lower()]
+        elif f.type is int:
+            v = 1 if f.name == "n_c" else f.default + 1  # preference=off requires n_c=1
+            argv += [f"--{f.name}", str(v)]
+        elif f.type is float:
+            v = f.default / 2
+            argv += [f"--{f.name}", repr(v)]
+        else:
+            v = strings[f.name]
+            argv += [f"--{f.name}", v]
+        want[f.name] = v
+    assert set(want) == {f.name for f in dataclasses.fields(Config)}
+    cfg, _ = parse_args(argv)
+    assert dataclasses.asdict(cfg) == want
+
+
+def test_help_lists_every_field(capsys):
+    with pytest.raises(SystemExit) as e:
+        parse_args(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for f in dataclasses.fields(Config):
+        assert f"--{f.name}" in out
+    for f in dataclasses.fields(Config):
+        assert f.metadata["help"], f"field {f.name} has no help string"
+
+
+# ---- errors ---------------------------------------------------------------------------------
+
+def test_unknown_flag_exits_2(capsys):
+    err = parse_exit(["--bogus", "1"], capsys)
+    assert "--bogus" in err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--steps", "-1"], "--steps"),
+    (["--steps", "abc"], "--steps"),
+    (["--gamma", "1.5"], "--gamma"),
+    (["--lam", "-0.1"], "--lam"),
+    (["--topk_frac", "0"], "--topk_frac"),
+    (["--planner", "foo"], "--planner"),
+    (["--prompt", "x"], "--prompt"),
+    (["--obs", "rgb"], "--obs"),
+    (["--device", "gpu"], "--device"),
+    (["--horizon", "0"], "--horizon"),
+    (["--n_p", "0"], "--n_p"),
+    (["--train_ratio", "-1"], "--train_ratio"),
+    (["--replay_capacity", "10"], "--replay_capacity"),
+    (["--prefill", "-5"], "--prefill"),
+    (["--prior_logits", "right_hip_y"], "--prior_logits"),
+    (["--prior_logits", "right_hip_y=two"], "--prior_logits"),
+    (["--prior_logits", "a=1,,b=2"], "--prior_logits"),
+])
+def test_bad_value_exits_2_naming_the_field(argv, needle, capsys):
+    err = parse_exit(argv, capsys)
+    assert needle in err
+    assert argv[1] in err  # the offending value is echoed
+
+
+def test_all_problems_reported_at_once(capsys):
+    err = parse_exit(["--steps", "-1", "--gamma", "2", "--planner", "foo"], capsys)
+    assert "--steps" in err and "--gamma" in err and "--planner" in err
+
+
+def test_unknown_task_hints_close_match(capsys):
+    err = parse_exit(["--task", "humanoid_wlak"], capsys)
+    assert "humanoid_wlak" in err and "did you mean" in err and "humanoid_walk" in err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message when CUDA is missing")
+def test_cuda_without_cuda_exits_2(capsys):
+    err = parse_exit(["--device", "cuda"], capsys)
+    assert "CUDA is not available" in err
+
+
+def test_validate_raises_value_error():
+    with pytest.raises(ValueError, match="--gamma"):
+        train.validate(Config(gamma=0.0))
+    train.validate(Config())  # the defaults are valid
+
+
+def test_parse_prior_logits():
+    assert parse_prior_logits("") == {}
+    assert parse_prior_logits("right_hip_y=2, left_hip_y=-1.5") == {"right_hip_y": 2.0, "left_hip_y": -1.5}
+    for bad in ("a", "=1", "a=", "a=1,a=2", "a=nan", "a=1,", "a b=1"):
+        with pytest.raises(ValueError):
+            parse_prior_logits(bad)
+
+
+def test_preference_off_forces_one_candidate(capsys):
+    cfg, _ = parse_args(["--preference", "off"])
+    assert cfg.n_c == 1
+    cfg, _ = parse_args(["--preference", "off", "--n_c", "8"])
+    assert cfg.n_c == 1
+    assert "n_c" in capsys.readouterr().err  # the user is told their flag was overridden
+    cfg, _ = parse_args(["--n_c", "8"])
+    assert cfg.n_c == 8
+
+
+# ---- config.json ----------------------------------------------------------------------------
+
+def test_config_json_round_trip(tmp_path):
+    cfg, _ = parse_args(["--config", "paper", "--prior_logits", "a=1", "--compile", "yes"])
+    path = tmp_path / "config.json"
+    save_config(cfg, path)
+    text = path.read_text()
+    d = json.loads(text)
+    assert list(d) == sorted(d) and text.startswith('{\n  "')  # sorted keys, indent 2
+    assert load_config(path) == cfg
+    assert type(load_config(path).train_ratio) is float
+
+
+def test_load_config_rejects_unknown_keys_and_bad_types(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({**dataclasses.asdict(Config()), "warp_drive": 9}))
+    with pytest.raises(ValueError, match="warp_drive"):
+        load_config(path)
+    path.write_text(json.dumps({"steps": "many"}))
+    with pytest.raises(ValueError, match="steps"):
+        load_config(path)
+    path.write_text(json.dumps({"gamma": 1}))  # an int for a float field is fine
+    assert load_config(path).gamma == 1.0
+
+
+def test_resume_uses_saved_config_then_flags(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    save_config(Config(deter=256, steps=30_000, logdir="elsewhere"), run / "config.json")
+    cfg, args = parse_args(["--resume", str(run), "--steps", "50000"])
+    assert args.resume == str(run) and args.eval is None
+    assert cfg.deter == 256 and cfg.steps == 50_000 and cfg.logdir == str(run)
+    cfg, args = parse_args(["--eval", str(run)])
+    assert args.eval == str(run) and cfg.deter == 256
+    assert "config.json" in parse_exit(["--resume", str(tmp_path / "nope")], capsys)
+    assert "--config" in parse_exit(["--resume", str(run), "--config", "paper"], capsys)
+    parse_exit(["--resume", str(run), "--eval", str(run)], capsys)
+
+
+# ---- the script -----------------------------------------------------------------------------
+
+def test_main_writes_config(tmp_path, capsys):
+    logdir = tmp_path / "run"
+    train.main(["--logdir", str(logdir), "--steps", "100", "--prefill", "0"])
+    cfg = load_config(logdir / "config.json")
+    assert cfg.steps == 100 and cfg.logdir == str(logdir)
+    assert json.loads(capsys.readouterr().out) == dataclasses.asdict(cfg)
+
+
+def test_script_bad_flag_exits_2_and_creates_nothing(tmp_path):
+    logdir = tmp_path / "run"
+    p = subprocess.run([sys.executable, "train.py", "--steps", "-1", "--logdir", str(logdir)],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "--steps" in p.stderr
+    assert not logdir.exists()

@@ -1,0 +1,445 @@
+"""Training entry point for FOCUS: config + CLI, replay buffer, and Algorithm 1.
+
+Paper: "FOCUS: High-Dimensional Model-Based RL via Focused Control Unit Sampling".
+This file implements Algorithm 1 (the outer loop that alternates environment interaction
+with world-model and behaviour learning). It is read top to bottom:
+
+    1. Config       one dataclass, every field a CLI flag; presets `tiny` (CPU, minutes) and `paper`.
+    2. CLI          parse_args / validate / save_config / load_config.
+    3. Replay       whole episodes as tensors, uniform sampling of length-T windows.
+    4. Algorithm 1  the training loop, evaluation, logging, checkpoints (further below).
+
+Borrowed from DreamerV3 (Hafner et al., 2023), not from the FOCUS paper:
+  - the "train ratio" (replayed time steps trained on per environment step) as the knob that
+    sets how many gradient updates happen per collected frame;
+  - uniform replay of fixed-length windows, each window starting from the model's initial state;
+  - the default hyperparameters of the world model and of the actor-critic.
+
+Usage:
+    python train.py --task humanoid_walk --config tiny
+    python train.py --config paper --task dog_trot --device cuda
+    python train.py --resume runs/humanoid_walk/20250101-120000
+"""
+
+import argparse
+import dataclasses
+import difflib
+import json
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+
+# =============================================================================================
+# 1. Config
+# =============================================================================================
+# Defaults are the `tiny` preset: humanoid on two CPU cores in minutes (DESIGN.md, section 11).
+# Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
+# "8M frames"; with action_repeat=2 the agent makes half as many decisions.
+
+@dataclass
+class Config:
+    # ---- run ----
+    task: str = field(default="humanoid_walk", metadata={"help": "DMC task as domain_task, e.g. humanoid_walk, dog_trot"})
+    obs: str = field(default="state", metadata={"help": "observation type: state (vector) | pixels (3xHxW uint8)"})
+    action_repeat: int = field(default=2, metadata={"help": "env frames per agent decision (the action is repeated)"})
+    size: int = field(default=64, metadata={"help": "pixel observation height = width (obs=pixels)"})
+    units: str = field(default="action", metadata={"help": "control-unit grouping: action (one unit per action dim) | joint"})
+    seed: int = field(default=0, metadata={"help": "random seed for torch and the environment"})
+    device: str = field(default="cpu", metadata={"help": "torch device: cpu | cuda | cuda:N"})
+    logdir: str = field(default="", metadata={"help": "output directory; empty = runs/<task>/<YYYYmmdd-HHMMSS>"})
+    steps: int = field(default=20_000, metadata={"help": "total budget in env frames (simulator control steps), prefill included"})
+    prefill: int = field(default=2_500, metadata={"help": "env frames of random-action episodes collected before training"})
+    train_ratio: float = field(default=16.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
+    eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
+    eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
+    log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
+    checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})
+    replay_capacity: int = field(default=1_000_000, metadata={"help": "replay size in stored steps; oldest whole episodes are evicted (FIFO)"})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the update functions (optional speed-up)"})
+    # ---- world model (DreamerV3, Appendix A) ----
+    batch_size: int = field(default=16, metadata={"help": "B: replay windows per world-model update"})
+    batch_length: int = field(default=32, metadata={"help": "T: time steps per replay window"})
+    deter: int = field(default=128, metadata={"help": "size of the deterministic GRU state h"})
+    hidden: int = field(default=128, metadata={"help": "width of every MLP hidden layer"})
+    stoch_groups: int = field(default=8, metadata={"help": "G: categorical groups of the stochastic state z"})
+    stoch_classes: int = field(default=8, metadata={"help": "K: classes per categorical group"})
+    mlp_layers: int = field(default=1, metadata={"help": "hidden layers of the MLPs (encoder, decoder, heads, actor, critic)"})
+    cnn_depth: int = field(default=16, metadata={"help": "channels of the first CNN stage (doubled per stage; obs=pixels)"})
+    wm_lr: float = field(default=1e-4, metadata={"help": "world-model Adam learning rate"})
+    wm_eps: float = field(default=1e-8, metadata={"help": "world-model Adam epsilon"})
+    wm_clip: float = field(default=1000.0, metadata={"help": "world-model gradient-norm clip"})
+    free_nats: float = field(default=1.0, metadata={"help": "free bits: KL clipped below at this many nats (Eq. 8)"})
+    pred_scale: float = field(default=1.0, metadata={"help": "weight of the prediction loss (Eq. 8)"})
+    dyn_scale: float = field(default=0.5, metadata={"help": "weight of the dynamics KL loss (Eq. 8)"})
+    rep_scale: float = field(default=0.1, metadata={"help": "weight of the representation KL loss (Eq. 8)"})
+    unimix: float = field(default=0.01, metadata={"help": "uniform mixture on every categorical (0.01 in DreamerV3)"})
+    # ---- behaviour (Sections 3.2-3.3) ----
+    imag_starts: int = field(default=128, metadata={"help": "posterior states of the B*T batch that start imagination (0 = all)"})
+    horizon: int = field(default=15, metadata={"help": "H: imagination horizon"})
+    gamma: float = field(default=1 - 1 / 333, metadata={"help": "discount factor"})
+    lam: float = field(default=0.95, metadata={"help": "lambda of the lambda-returns"})
+    eta: float = field(default=3e-4, metadata={"help": "eta: entropy weight in the actor loss (Eq. 5)"})
+    n_c: int = field(default=4, metadata={"help": "N_c: candidate prompts/actions per imagination step (forced to 1 with preference=off)"})
+    div_scale: float = field(default=1.0, metadata={"help": "weight of the diversity loss L_div (Eq. 3)"})
+    cst_scale: float = field(default=1.0, metadata={"help": "weight of the consistency loss L_cst (Eq. 4)"})
+    actor_lr: float = field(default=3e-5, metadata={"help": "actor (preference + interaction policy) Adam learning rate"})
+    critic_lr: float = field(default=3e-5, metadata={"help": "critic Adam learning rate"})
+    ac_eps: float = field(default=1e-5, metadata={"help": "actor and critic Adam epsilon"})
+    ac_clip: float = field(default=100.0, metadata={"help": "actor and critic gradient-norm clip"})
+    slow_critic_rate: float = field(default=0.02, metadata={"help": "EMA rate of the slow critic copy"})
+    slow_critic_scale: float = field(default=1.0, metadata={"help": "weight of the slow-critic regulariser"})
+    retnorm_decay: float = field(default=0.99, metadata={"help": "EMA decay of the return percentiles P5, P95"})
+    preference: str = field(default="on", metadata={"help": "on: FOCUS hierarchical policy | off: flat DreamerV3 actor"})
+    prompt: str = field(default="bernoulli", metadata={"help": "prompt sampler: bernoulli | gumbel_topk (Appendix C.7)"})
+    topk_frac: float = field(default=0.1, metadata={"help": "fraction of control units selected by gumbel_topk"})
+    prior_logits: str = field(default="", metadata={"help": "prior added to preference logits per unit name, e.g. right_hip_y=2,left_hip_y=2"})
+    # ---- planner (Section 3.4) ----
+    planner: str = field(default="smc", metadata={"help": "action selection: smc (Eq. 6) | cem | mppi | policy (no planning)"})
+    n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
+    plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
+    smc_loglik: bool = field(default=False, metadata={"help": "add the policy log-likelihood to the SMC weights"})
+    smc_resample: bool = field(default=False, metadata={"help": "resample SMC particles at every planning step"})
+    cem_iters: int = field(default=6, metadata={"help": "CEM refit iterations"})
+    cem_samples: int = field(default=512, metadata={"help": "CEM action sequences per iteration"})
+    cem_elites: int = field(default=64, metadata={"help": "CEM elites used to refit the Gaussian"})
+    mppi_iters: int = field(default=6, metadata={"help": "MPPI iterations (TD-MPC2 default 6)"})
+    mppi_samples: int = field(default=512, metadata={"help": "MPPI Gaussian action sequences per iteration"})
+    mppi_policy_samples: int = field(default=24, metadata={"help": "MPPI action sequences from the policy"})
+    mppi_elites: int = field(default=64, metadata={"help": "MPPI elites"})
+    mppi_temperature: float = field(default=0.5, metadata={"help": "MPPI softmax temperature over elite values"})
+    mppi_horizon: int = field(default=3, metadata={"help": "MPPI planning horizon (TD-MPC2 default 3)"})
+
+
+# Presets are overrides of the dataclass defaults above.
+PRESETS = {
+    "tiny": {},
+    # `paper` = DreamerV3 "small"-ish DMC model sizes (deter 512, hidden 512, 32x32 latents,
+    # 2-layer MLPs, CNN depth 32) and the paper's budget on Humanoid (8M frames, 10 eval episodes).
+    "paper": dict(
+        steps=8_000_000, prefill=5_000, obs="pixels",
+        # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
+        # a policy step is 2 frames, so 256 replayed steps per frame.
+        train_ratio=256.0,
+        batch_size=16, batch_length=64,
+        deter=512, hidden=512, stoch_groups=32, stoch_classes=32, mlp_layers=2, cnn_depth=32,
+        imag_starts=0, replay_capacity=1_000_000,
+        eval_every=100_000, eval_episodes=10, log_every=10_000,
+    ),
+}
+
+
+# =============================================================================================
+# 2. CLI: parse, validate, save, load
+# =============================================================================================
+
+CHOICES = {
+    "obs": ("state", "pixels"),
+    "units": ("action", "joint"),
+    "preference": ("on", "off"),
+    "prompt": ("bernoulli", "gumbel_topk"),
+    "planner": ("smc", "cem", "mppi", "policy"),
+}
+
+
+def parse_bool(s: str) -> bool:
+    """'true/false/1/0/yes/no' (any case) -> bool; argparse turns the error into exit code 2."""
+    table = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+    if s.lower() not in table:
+        raise argparse.ArgumentTypeError(f"expected true/false/1/0/yes/no, got {s!r}")
+    return table[s.lower()]
+
+
+def parse_prior_logits(s: str) -> dict[str, float]:
+    """'right_hip_y=2,left_hip_y=-1.5' -> {'right_hip_y': 2.0, 'left_hip_y': -1.5}; '' -> {}.
+
+    Names are checked against the environment's control units later, when the env exists.
+    """
+    out = {}
+    if not s.strip():
+        return out
+    for item in s.split(","):
+        name, sep, value = item.partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or not name or not re.fullmatch(r"[A-Za-z0-9_.:-]+", name):
+            raise ValueError(f"bad prior_logits item {item!r}: expected name=float, e.g. right_hip_y=2")
+        try:
+            x = float(value)
+        except ValueError:
+            raise ValueError(f"bad prior_logits value in {item!r}: {value!r} is not a number") from None
+        if x != x or abs(x) == float("inf"):
+            raise ValueError(f"bad prior_logits value in {item!r}: must be finite")
+        if name in out:
+            raise ValueError(f"prior_logits names {name!r} twice")
+        out[name] = x
+    return out
+
+
+def validate(cfg: Config) -> None:
+    """Raise ValueError listing EVERY problem of `cfg`, so that a run fails before creating anything."""
+    c, errors = cfg, []
+
+    def need(ok: bool, msg: str):
+        if not ok:
+            errors.append(msg)
+
+    for name, options in CHOICES.items():
+        need(getattr(c, name) in options, f"--{name} must be one of {'|'.join(options)} (got {getattr(c, name)!r})")
+
+    # Device: cpu, cuda or cuda:N, and CUDA must actually be there.
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", c.device):
+        errors.append(f"--device must be cpu, cuda or cuda:N (got {c.device!r})")
+    elif c.device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            errors.append(f"--device {c.device}: CUDA is not available on this machine (use --device cpu)")
+        elif ":" in c.device and int(c.device.split(":")[1]) >= torch.cuda.device_count():
+            errors.append(f"--device {c.device}: only {torch.cuda.device_count()} CUDA device(s) here")
+
+    # Sizes and counts that must be >= 1 (or >= 0).
+    for name in ("steps", "action_repeat", "size", "eval_every", "log_every", "batch_size", "batch_length",
+                 "deter", "hidden", "stoch_groups", "stoch_classes", "mlp_layers", "cnn_depth", "horizon",
+                 "n_c", "n_p", "plan_horizon", "cem_iters", "cem_samples", "cem_elites", "mppi_iters",
+                 "mppi_samples", "mppi_elites", "mppi_horizon"):
+        need(getattr(c, name) >= 1, f"--{name} must be >= 1 (got {getattr(c, name)})")
+    for name in ("prefill", "eval_episodes", "imag_starts", "mppi_policy_samples", "train_ratio", "free_nats",
+                 "pred_scale", "dyn_scale", "rep_scale", "eta", "div_scale", "cst_scale", "slow_critic_scale"):
+        need(getattr(c, name) >= 0, f"--{name} must be >= 0 (got {getattr(c, name)})")
+    for name in ("checkpoint_every_s", "wm_lr", "wm_eps", "wm_clip", "actor_lr", "critic_lr", "ac_eps", "ac_clip",
+                 "mppi_temperature"):
+        need(getattr(c, name) > 0, f"--{name} must be > 0 (got {getattr(c, name)})")
+
+    # Ranges and relations between fields.
+    need(0 < c.gamma <= 1, f"--gamma must be in (0, 1] (got {c.gamma})")
+    need(0 <= c.lam <= 1, f"--lam must be in [0, 1] (got {c.lam})")
+    need(0 < c.topk_frac <= 1, f"--topk_frac must be in (0, 1] (got {c.topk_frac})")
+    need(0 <= c.unimix < 1, f"--unimix must be in [0, 1) (got {c.unimix})")
+    need(0 < c.slow_critic_rate <= 1, f"--slow_critic_rate must be in (0, 1] (got {c.slow_critic_rate})")
+    need(0 <= c.retnorm_decay < 1, f"--retnorm_decay must be in [0, 1) (got {c.retnorm_decay})")
+    need(c.prefill <= c.steps, f"--prefill ({c.prefill}) must be <= --steps ({c.steps}): prefill is part of the budget")
+    need(c.replay_capacity >= c.batch_length,
+         f"--replay_capacity ({c.replay_capacity}) must be >= --batch_length ({c.batch_length})")
+    need(c.imag_starts <= c.batch_size * c.batch_length,
+         f"--imag_starts ({c.imag_starts}) must be <= batch_size*batch_length ({c.batch_size * c.batch_length}), or 0 = all")
+    need(c.cem_elites <= c.cem_samples, f"--cem_elites ({c.cem_elites}) must be <= --cem_samples ({c.cem_samples})")
+    need(c.mppi_elites <= c.mppi_samples + c.mppi_policy_samples,
+         f"--mppi_elites ({c.mppi_elites}) must be <= mppi_samples + mppi_policy_samples")
+    try:
+        parse_prior_logits(c.prior_logits)
+    except ValueError as e:
+        errors.append(f"--prior_logits {c.prior_logits!r}: {e}")
+
+    # Task: ask envs.py, imported only here so that the CLI of this file loads fast.
+    import envs
+    tasks = list(envs.list_tasks())
+    if c.task not in tasks:
+        close = difflib.get_close_matches(c.task, tasks, n=3)
+        hint = f" did you mean {' or '.join(close)}?" if close else ""
+        errors.append(f"--task {c.task!r} is not a DMC task.{hint} valid tasks: {', '.join(sorted(tasks))}")
+
+    if errors:
+        raise ValueError("invalid config:\n  " + "\n  ".join(errors))
+
+
+def default_logdir(task: str) -> str:
+    return str(Path("runs") / task / time.strftime("%Y%m%d-%H%M%S"))
+
+
+def parse_args(argv=None) -> tuple[Config, argparse.Namespace]:
+    """Command line -> (Config, namespace with .resume and .eval).
+
+    Precedence: dataclass defaults < preset (--config) < explicit flags.
+    With --resume DIR or --eval DIR the saved DIR/config.json takes the place of the preset,
+    so a run continues (or is evaluated) with the sizes it was trained with.
+    Any problem is reported through parser.error (exit code 2) before anything is created.
+    """
+    parser = argparse.ArgumentParser(description="FOCUS on the DeepMind Control Suite (Algorithm 1).")
+    parser.add_argument("--config", choices=sorted(PRESETS), default=None, help="preset (default: tiny)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its checkpoint.pt")
+    mode.add_argument("--eval", metavar="DIR", default=None, help="only evaluate the checkpoint in DIR")
+    for f in dataclasses.fields(Config):
+        kind = {bool: parse_bool, int: int, float: float, str: str}[f.type]
+        # default=None marks "not given", so that an explicit flag can override the preset.
+        parser.add_argument(f"--{f.name}", type=kind, default=None, metavar=f.type.__name__.upper(),
+                            help=f"{f.metadata['help']} (tiny: {f.default!r})".replace("%", "%%"))
+    args = parser.parse_args(argv)
+
+    explicit = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
+    run_dir = args.resume or args.eval
+    if run_dir is not None:
+        if args.config is not None:
+            parser.error("--config cannot be combined with --resume/--eval: the run's config.json is used")
+        path = Path(run_dir) / "config.json"
+        if not path.is_file():
+            parser.error(f"{path} does not exist: is {run_dir!r} a run directory?")
+        try:
+            base = dataclasses.asdict(load_config(path))
+        except ValueError as e:
+            parser.error(str(e))
+        base["logdir"] = str(run_dir)  # the run keeps writing into its own directory
+    else:
+        base = dataclasses.asdict(Config(**PRESETS[args.config or "tiny"]))
+    cfg = Config(**{**base, **explicit})
+
+    try:
+        validate(cfg)
+    except ValueError as e:
+        parser.error(str(e))
+
+    # With --preference off the actor is DreamerV3's flat actor: there are no prompts to
+    # choose between, so there is exactly one candidate per imagination step.
+    if cfg.preference == "off" and cfg.n_c != 1:
+        if "n_c" in explicit:
+            print(f"note: --preference off uses n_c=1 (ignoring --n_c {cfg.n_c})", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, n_c=1)
+    if not cfg.logdir:
+        cfg = dataclasses.replace(cfg, logdir=default_logdir(cfg.task))
+    return cfg, args
+
+
+def save_config(cfg: Config, path) -> None:
+    Path(path).write_text(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True) + "\n")
+
+
+def load_config(path) -> Config:
+    """config.json -> Config. Unknown keys or wrong types raise ValueError; missing keys keep defaults."""
+    d = json.loads(Path(path).read_text())
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    types = {f.name: f.type for f in dataclasses.fields(Config)}
+    unknown = sorted(set(d) - set(types))
+    if unknown:
+        raise ValueError(f"{path}: unknown config keys {unknown}")
+    for k, v in d.items():
+        if types[k] is float and type(v) is int:
+            d[k] = float(v)  # JSON writes 2.0 as 2.0, but a hand-edited file may say 2
+        elif type(d[k]) is not types[k]:
+            raise ValueError(f"{path}: {k} should be {types[k].__name__}, got {v!r}")
+    return Config(**d)
+
+
+# =============================================================================================
+# 3. Replay buffer
+# =============================================================================================
+# An episode of T transitions is stored as T+1 rows, one per observation:
+#   obs      [T+1, *obs_shape]  float32 (state) or uint8 (pixels; kept as uint8 to save memory)
+#   action   [T+1, A] float32   action[t] is the action that LED to obs[t]; zeros at t=0
+#   reward   [T+1]    float32   reward[t] was received on arriving at obs[t]; 0 at t=0
+#   is_first [T+1]    bool      True only at t=0
+#   cont     [T+1]    float32   1.0, or 0.0 when obs[t] is a true terminal (the env's discount)
+# This "arriving" convention puts everything the RSSM needs at step t (previous action, new obs)
+# in row t, which is how DreamerV3 stores data.
+
+KEYS = ("obs", "action", "reward", "is_first", "cont")
+
+
+class Replay:
+    """Whole episodes as CPU tensors; FIFO over episodes; uniform over all length-T windows."""
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self.episodes: list[dict] = []
+        self.steps = 0  # total stored rows over all episodes
+        self._cum = {}  # T -> cumulative window counts, cached until the next add/evict
+
+    def __len__(self) -> int:
+        return self.steps
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    def add_episode(self, ep: dict) -> None:
+        missing, extra = set(KEYS) - set(ep), set(ep) - set(KEYS)
+        if missing or extra:
+            raise ValueError(f"episode keys must be {KEYS}; missing {sorted(missing)}, unexpected {sorted(extra)}")
+        if not all(isinstance(ep[k], torch.Tensor) for k in KEYS):
+            raise ValueError("episode values must be torch tensors")
+        n = ep["obs"].shape[0] if ep["obs"].dim() > 0 else 0
+        shapes = {k: tuple(ep[k].shape) for k in KEYS}
+        if n < 1 or any(s[:1] != (n,) for s in shapes.values()):
+            raise ValueError(f"all episode tensors need the same length T+1 >= 1 along dim 0, got {shapes}")
+        if ep["action"].dim() != 2 or any(ep[k].dim() != 1 for k in ("reward", "is_first", "cont")):
+            raise ValueError(f"expected action [T+1, A] and reward/is_first/cont [T+1], got {shapes}")
+        if ep["is_first"].dtype != torch.bool or not ep["is_first"][0] or ep["is_first"][1:].any():
+            raise ValueError("is_first must be a bool tensor that is True at t=0 only")
+        for k in ("action", "reward", "cont"):
+            if not ep[k].is_floating_point():
+                raise ValueError(f"episode {k} must be a floating-point tensor, got {ep[k].dtype}")
+        if self.episodes:
+            first = self.episodes[0]
+            for k in ("obs", "action"):
+                if ep[k].shape[1:] != first[k].shape[1:] or (k == "obs" and ep[k].dtype != first[k].dtype):
+                    raise ValueError(f"episode {k} is {ep[k].dtype}{list(ep[k].shape[1:])} per step, but the "
+                                     f"buffer holds {first[k].dtype}{list(first[k].shape[1:])}")
+        ep = {k: ep[k].detach().cpu().contiguous() for k in KEYS}
+        for k in ("action", "reward", "cont"):
+            ep[k] = ep[k].float()
+        self.episodes.append(ep)
+        self.steps += n
+        # FIFO: drop whole oldest episodes while over capacity, but never the one just added
+        # (an episode longer than the capacity would otherwise vanish on arrival).
+        while self.steps > self.capacity and len(self.episodes) > 1:
+            self.steps -= self.episodes.pop(0)["obs"].shape[0]
+        self._cum = {}
+
+    def _window_cumsum(self, T: int) -> torch.Tensor:
+        # Episode of n rows holds max(n - T + 1, 0) windows of length T.  # (num_episodes,)
+        if T not in self._cum:
+            lengths = torch.tensor([e["obs"].shape[0] for e in self.episodes], dtype=torch.long)
+            self._cum[T] = (lengths - T + 1).clamp(min=0).cumsum(0)
+        return self._cum[T]
+
+    def sample(self, B: int, T: int, generator: torch.Generator | None = None) -> dict:
+        """B windows of T consecutive rows -> dict of [B, T, ...] tensors.
+
+        Every valid window (in any episode) is equally likely: we draw a global window index
+        uniformly and find its episode by binary search over cumulative window counts, so an
+        episode is chosen with probability proportional to its number of windows, len - T + 1.
+        """
+        if T < 1 or B < 1:
+            raise ValueError(f"sample needs B >= 1 and T >= 1, got B={B}, T={T}")
+        cum = self._window_cumsum(T)
+        total = int(cum[-1]) if len(cum) else 0
+        if total == 0:
+            longest = max((e["obs"].shape[0] for e in self.episodes), default=0)
+            raise ValueError(f"no stored episode has {T} steps to sample a window from "
+                             f"({self.num_episodes} episodes, longest {longest} steps)")
+        idx = torch.randint(total, (B,), generator=generator)            # (B,) global window ids
+        ep_ids = torch.searchsorted(cum, idx, right=True)                 # (B,) episode of each window
+        starts = idx - torch.cat([cum.new_zeros(1), cum])[ep_ids]         # (B,) offset inside the episode
+        out = {k: torch.stack([self.episodes[e][k][s:s + T] for e, s in zip(ep_ids.tolist(), starts.tolist())])
+               for k in KEYS}                                             # each (B, T, ...)
+        # A window usually starts mid-episode, but the model has no memory of what came before:
+        # marking its first step is_first makes the RSSM start from its learned initial state,
+        # exactly as at a true episode start (DreamerV3 does the same).
+        out["is_first"][:, 0] = True
+        return out
+
+    def state_dict(self) -> dict:
+        return {"capacity": self.capacity, "episodes": list(self.episodes)}
+
+    def load_state_dict(self, d: dict) -> None:
+        # Start empty, then re-add every episode: add_episode re-checks each one.
+        self.capacity, self.episodes, self.steps, self._cum = int(d["capacity"]), [], 0, {}
+        for ep in d["episodes"]:
+            self.add_episode(ep)
+
+
+# ---- Algorithm 1: the training loop (below) ----
+
+def main(argv=None):
+    # Placeholder until the training loop lands: parse, create the logdir, write config.json.
+    cfg, args = parse_args(argv)
+    logdir = Path(cfg.logdir)
+    logdir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, logdir / "config.json")
+    print(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,347 @@
+"""The DreamerV3 world model that FOCUS builds on (paper Section 3.1 (i), Appendix A, Eq. 7-8).
+
+    Sequence model:     h_t = f(h_{t-1}, z_{t-1}, a_{t-1})        GRU with LayerNorm      (RSSM.core)
+    Encoder:            z_t ~ q(z_t | h_t, x_t)                    posterior               (RSSM.obs_step)
+    Dynamics predictor: z^_t ~ p(z^_t | h_t)                       prior                   (RSSM.imagine_step)
+    Reward predictor:   r^_t = r(h_t, z_t)                         two-hot head            (WorldModel.reward)
+    Continue predictor: c^_t = c(h_t, z_t)                         Bernoulli head          (WorldModel.cont)
+    Decoder:            x^_t = g(h_t, z_t)                         MLP or transposed CNN   (WorldModel.decoder)
+
+    Loss (Eq. 8):  L = pred + 0.5 * dyn + 0.1 * rep, with the DreamerV3 scales and 1 nat of free bits.
+
+What comes from DreamerV3 (Hafner et al., 2023/2025) rather than the FOCUS paper: symlog inputs and
+targets, two-hot reward regression, 1% "unimix" on every categorical, free bits, the learned initial
+state, LayerNorm + SiLU blocks, and the optimiser settings. This file is the bottom floor of the house:
+the small helpers that other files need (`mlp`, `symlog`, `twohot`, `TwoHotHead`) live here too.
+
+A latent state is a dict of tensors with the same leading shape [...]:
+    deter  [..., D]       h_t, the GRU state
+    stoch  [..., G, K]    z_t, G one-hot categoricals of K classes (straight-through samples)
+    logits [..., G, K]    log-probabilities of z_t's distribution (after unimix)
+"""
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# ----------------------------------------------------------------------------------------------
+# Symlog and two-hot (DreamerV3 Section "Robust predictions")
+# ----------------------------------------------------------------------------------------------
+
+def symlog(x):
+    """symlog(x) = sign(x) * ln(1 + |x|): squashes large magnitudes, keeps small ones ~linear."""
+    # BEGIN ASSIGNMENT symlog_twohot
+    return torch.sign(x) * torch.log1p(torch.abs(x))
+    # END ASSIGNMENT symlog_twohot
+
+
+def symexp(x):
+    """symexp(x) = sign(x) * (exp(|x|) - 1), the inverse of symlog."""
+    # BEGIN ASSIGNMENT symlog_twohot
+    return torch.sign(x) * torch.expm1(torch.abs(x))
+    # END ASSIGNMENT symlog_twohot
+
+
+def twohot(x, bins):
+    """Two-hot encoding of x [...] over ascending bins [K] -> weights [..., K] that sum to 1.
+
+    If bins[k] <= x < bins[k+1], the weight goes to the two neighbours, linearly by distance:
+        w_k = (bins[k+1] - x) / (bins[k+1] - bins[k]),   w_{k+1} = 1 - w_k,
+    so that sum_k w_k * bins[k] == x. Values outside [bins[0], bins[-1]] are clipped to the ends.
+    """
+    # BEGIN ASSIGNMENT symlog_twohot
+    K = bins.shape[0]
+    x = x.clamp(bins[0], bins[-1])
+    # index of the right neighbour: the first bin strictly greater than x, kept inside [1, K-1]
+    hi = torch.searchsorted(bins, x.contiguous(), right=True).clamp(1, K - 1)  # [...]
+    lo = hi - 1
+    w_hi = (x - bins[lo]) / (bins[hi] - bins[lo])                              # [...]
+    out = torch.zeros(*x.shape, K, dtype=x.dtype, device=x.device)             # [..., K]
+    out.scatter_(-1, lo.unsqueeze(-1), (1 - w_hi).unsqueeze(-1))
+    out.scatter_add_(-1, hi.unsqueeze(-1), w_hi.unsqueeze(-1))
+    return out
+    # END ASSIGNMENT symlog_twohot
+
+
+# ----------------------------------------------------------------------------------------------
+# Building blocks: Linear -> LayerNorm -> SiLU everywhere (DreamerV3)
+# ----------------------------------------------------------------------------------------------
+
+def mlp(inp, hidden, layers, out=None):
+    """`layers` blocks of Linear -> LayerNorm -> SiLU, then an optional plain Linear to `out`."""
+    mods, dim = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(dim, hidden, bias=False), nn.LayerNorm(hidden), nn.SiLU()]
+        dim = hidden
+    if out is not None:
+        mods.append(nn.Linear(dim, out))
+    return nn.Sequential(*mods)
+
+
+class TwoHotHead(nn.Module):
+    """A scalar predicted as a categorical over 255 bins evenly spaced in symlog space on [-20, 20].
+
+    The prediction is symexp(sum_k p_k * bins_k); the loss is the cross-entropy against the two-hot
+    encoding of symlog(target). Used for the reward (here) and for the critic (focus.py).
+    The output layer starts at zero, so that early predictions are 0 rather than random (DreamerV3).
+    """
+
+    def __init__(self, inp, hidden, layers, bins=255):
+        super().__init__()
+        self.net = mlp(inp, hidden, layers, bins)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+        self.register_buffer("bins", torch.linspace(-20.0, 20.0, bins))
+
+    def logits(self, feat):
+        return self.net(feat)                                          # [..., 255]
+
+    def mean(self, feat):
+        return symexp((self.logits(feat).softmax(-1) * self.bins).sum(-1))  # [...]
+
+    def loss(self, feat, target):
+        """-log p(target) under the two-hot likelihood; target [...] in raw (not symlog) units."""
+        logp = self.logits(feat).log_softmax(-1)                       # [..., 255]
+        return -(twohot(symlog(target), self.bins) * logp).sum(-1)     # [...]
+
+
+class ChannelNorm(nn.LayerNorm):
+    """LayerNorm over the channels of a [B, C, H, W] feature map."""
+
+    def forward(self, x):
+        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+class ConvEncoder(nn.Module):
+    """3x64x64 uint8 image -> embedding: 4 stride-2 stages (64 -> 32 -> 16 -> 8 -> 4), depth d,2d,4d,8d."""
+
+    def __init__(self, depth):
+        super().__init__()
+        mods, cin = [], 3
+        for i in range(4):
+            cout = depth * 2 ** i
+            mods += [nn.Conv2d(cin, cout, 4, 2, 1, bias=False), ChannelNorm(cout), nn.SiLU()]
+            cin = cout
+        self.net = nn.Sequential(*mods)
+        self.out_dim = cin * 4 * 4
+
+    def forward(self, obs):                                            # [..., 3, 64, 64] uint8
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *obs.shape[-3:]).float() / 255.0 - 0.5     # [N, 3, 64, 64] in [-0.5, 0.5]
+        return self.net(x).reshape(*lead, self.out_dim)                # [..., 8d*4*4]
+
+
+class ConvDecoder(nn.Module):
+    """feat -> 3x64x64 image in [0, 1] (mean of a unit-variance Gaussian): the encoder mirrored."""
+
+    def __init__(self, feat_dim, depth):
+        super().__init__()
+        self.depth = depth
+        self.inp = nn.Linear(feat_dim, 8 * depth * 4 * 4)
+        mods, cin = [], 8 * depth
+        for i in range(3):
+            cout = cin // 2
+            mods += [nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False), ChannelNorm(cout), nn.SiLU()]
+            cin = cout
+        mods.append(nn.ConvTranspose2d(cin, 3, 4, 2, 1))               # last stage: no norm
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, feat):                                           # [..., F]
+        lead = feat.shape[:-1]
+        x = self.inp(feat.reshape(-1, feat.shape[-1])).reshape(-1, 8 * self.depth, 4, 4)
+        return (self.net(x) + 0.5).reshape(*lead, 3, 64, 64)           # [..., 3, 64, 64]
+
+
+# ----------------------------------------------------------------------------------------------
+# KL balancing with free bits (Eq. 8, dyn and rep)
+# ----------------------------------------------------------------------------------------------
+
+def categorical_kl(logits_p, logits_q):
+    """KL(p || q) of G independent categoricals, summed over the groups: [..., G, K] -> [...]."""
+    logp, logq = logits_p.log_softmax(-1), logits_q.log_softmax(-1)
+    return (logp.exp() * (logp - logq)).sum(-1).sum(-1)
+
+
+def kl_losses(post_logits, prior_logits, free_nats=1.0):
+    """Eq. 8:  dyn = max(free, KL(sg(q) || p)),  rep = max(free, KL(q || sg(p))), mean over B, T.
+
+    post_logits = q(z_t | h_t, x_t), prior_logits = p(z_t | h_t), both [B, T, G, K] after unimix.
+    The KL is summed over the G groups of a step *before* the free-bits clip, then averaged.
+    Both have the same value; they differ in where the gradient goes: dyn trains the prior to
+    predict the posterior, rep trains the posterior (the representation) to be predictable.
+    """
+    # BEGIN ASSIGNMENT kl_losses
+    dyn = categorical_kl(post_logits.detach(), prior_logits)           # [B, T]
+    rep = categorical_kl(post_logits, prior_logits.detach())           # [B, T]
+    dyn = torch.clamp(dyn, min=free_nats).mean()
+    rep = torch.clamp(rep, min=free_nats).mean()
+    return dyn, rep
+    # END ASSIGNMENT kl_losses
+
+
+# ----------------------------------------------------------------------------------------------
+# RSSM: recurrent state-space model with categorical latents
+# ----------------------------------------------------------------------------------------------
+
+class LayerNormGRU(nn.Module):
+    """GRU cell with LayerNorm on the gates, as in DreamerV3 (update gate biased towards keeping h)."""
+
+    def __init__(self, inp, deter):
+        super().__init__()
+        self.linear = nn.Linear(inp + deter, 3 * deter, bias=False)
+        self.norm = nn.LayerNorm(3 * deter)
+
+    def forward(self, x, h):
+        reset, cand, update = self.norm(self.linear(torch.cat([x, h], -1))).chunk(3, -1)
+        reset = torch.sigmoid(reset)
+        cand = torch.tanh(reset * cand)
+        update = torch.sigmoid(update - 1)     # -1: start by mostly keeping the old state
+        return update * cand + (1 - update) * h
+
+
+class RSSM(nn.Module):
+    def __init__(self, embed_dim, action_dim, deter, hidden, groups, classes, unimix=0.01):
+        super().__init__()
+        self.deter, self.groups, self.classes, self.unimix = deter, groups, classes, unimix
+        self.img_in = mlp(groups * classes + action_dim, hidden, 1)     # (z_{t-1}, a_{t-1}) -> GRU input
+        self.core = LayerNormGRU(hidden, deter)                        # h_t = f(h_{t-1}, z_{t-1}, a_{t-1})
+        self.prior_net = mlp(deter, hidden, 1, groups * classes)       # p(z_t | h_t)
+        self.post_net = mlp(deter + embed_dim, hidden, 1, groups * classes)  # q(z_t | h_t, x_t)
+        self.h0 = nn.Parameter(torch.zeros(deter))                     # learned initial state (tanh below)
+
+    @property
+    def feat_dim(self):
+        return self.deter + self.groups * self.classes
+
+    def feat(self, state):
+        """s_t = concat(h_t, flatten(z_t)) -- the paper's latent state s_t."""
+        return torch.cat([state["deter"], state["stoch"].flatten(-2)], -1)  # [..., D + G*K]
+
+    def _dist(self, raw):
+        """Raw network output [..., G*K] -> log-probs [..., G, K] with 1% uniform mixed in (unimix)."""
+        probs = raw.unflatten(-1, (self.groups, self.classes)).softmax(-1)
+        probs = (1 - self.unimix) * probs + self.unimix / self.classes
+        return torch.log(probs)
+
+    def _sample(self, logits, generator=None):
+        """Straight-through one-hot sample: value one-hot, gradient of the probabilities."""
+        # Gumbel-max draws exactly from Categorical(logits) and accepts a torch.Generator.
+        u = torch.rand(logits.shape, generator=generator, device=logits.device).clamp_(1e-20, 1.0)
+        index = (logits - torch.log(-torch.log(u))).argmax(-1)
+        onehot = F.one_hot(index, self.classes).to(logits.dtype)
+        probs = logits.exp()
+        return onehot + probs - probs.detach()
+
+    def initial(self, batch):
+        """The learned initial state for `batch` sequences: h_0 = tanh(w), z_0 = mode of p(z | h_0)."""
+        deter = torch.tanh(self.h0).expand(batch, self.deter)
+        logits = self._dist(self.prior_net(deter))
+        stoch = F.one_hot(logits.argmax(-1), self.classes).to(deter.dtype)
+        return {"deter": deter, "stoch": stoch, "logits": logits}
+
+    def _reset(self, state, prev_action, is_first):
+        """Where is_first [B] is set, start from the initial state and a zero previous action."""
+        init = self.initial(is_first.shape[0])
+        pick = lambda new, old: torch.where(is_first.view(-1, *[1] * (old.dim() - 1)), new, old)
+        state = {k: pick(init[k], v) for k, v in state.items()}
+        return state, pick(torch.zeros_like(prev_action), prev_action)
+
+    def imagine_step(self, state, action, generator=None):
+        """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...]."""
+        x = self.img_in(torch.cat([state["stoch"].flatten(-2), action], -1))
+        deter = self.core(x, state["deter"])
+        logits = self._dist(self.prior_net(deter))
+        return {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
+
+    def obs_step(self, state, prev_action, embed, is_first, generator=None):
+        """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior s_t). Shapes [B, ...]."""
+        state, prev_action = self._reset(state, prev_action, is_first)
+        prior = self.imagine_step(state, prev_action, generator)
+        logits = self._dist(self.post_net(torch.cat([prior["deter"], embed], -1)))
+        post = {"deter": prior["deter"], "stoch": self._sample(logits, generator), "logits": logits}
+        return post, prior
+
+    def observe(self, embed, action, is_first, state=None):
+        """Filter a [B, T] sequence. action[:, t] is a_{t-1}, the action that led to x_t.
+
+        Returns (posterior, prior) dicts of [B, T, ...] tensors.
+        """
+        B, T = embed.shape[:2]
+        state = self.initial(B) if state is None else state
+        posts, priors = [], []
+        for t in range(T):
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t])
+            posts.append(state)
+            priors.append(prior)
+        stack = lambda seq: {k: torch.stack([s[k] for s in seq], 1) for k in seq[0]}  # [B, T, ...]
+        return stack(posts), stack(priors)
+
+
+# ----------------------------------------------------------------------------------------------
+# The world model: encoder, RSSM, decoder, reward and continue heads, Eq. 8 loss
+# ----------------------------------------------------------------------------------------------
+
+class WorldModel(nn.Module):
+    def __init__(self, obs_shape, action_dim, cfg):
+        super().__init__()
+        self.pixels = len(obs_shape) == 3
+        if self.pixels:
+            self.encoder = ConvEncoder(cfg.cnn_depth)
+            embed_dim = self.encoder.out_dim
+        else:   # state vector: MLP on symlog(obs)
+            self.encoder = mlp(obs_shape[0], cfg.hidden, cfg.mlp_layers)
+            embed_dim = cfg.hidden
+        self.rssm = RSSM(embed_dim, action_dim, cfg.deter, cfg.hidden,
+                         cfg.stoch_groups, cfg.stoch_classes, cfg.unimix)
+        F_ = self.rssm.feat_dim
+        self.decoder = (ConvDecoder(F_, cfg.cnn_depth) if self.pixels
+                        else mlp(F_, cfg.hidden, cfg.mlp_layers, obs_shape[0]))
+        self.reward = TwoHotHead(F_, cfg.hidden, cfg.mlp_layers)       # r(h_t, z_t)
+        self.cont = mlp(F_, cfg.hidden, cfg.mlp_layers, 1)             # c(h_t, z_t), Bernoulli logit
+        self.cfg = cfg
+        self.opt = torch.optim.Adam(self.parameters(), lr=cfg.wm_lr, eps=cfg.wm_eps)
+
+    def embed(self, obs):
+        return self.encoder(obs if self.pixels else symlog(obs))
+
+    def cont_prob(self, feat):
+        return torch.sigmoid(self.cont(feat).squeeze(-1))
+
+    def loss(self, batch):
+        """Eq. 8 on a [B, T] batch -> (loss, posterior states [B, T, ...], metrics dict of floats)."""
+        obs, action, reward, cont = batch["obs"], batch["action"], batch["reward"], batch["cont"]
+        post, prior = self.rssm.observe(self.embed(obs), action, batch["is_first"])
+        feat = self.rssm.feat(post)                                    # [B, T, F]
+
+        # L_pred = -ln p(x_t | s_t) - ln p(r_t | s_t) - ln p(c_t | s_t), each summed over its dims
+        if self.pixels:   # unit-variance Gaussian on [0, 1] pixels == squared error (up to a constant)
+            recon = ((self.decoder(feat) - obs.float() / 255.0) ** 2).sum((-3, -2, -1))
+        else:             # DreamerV3 symlog-MSE on state vectors
+            recon = ((self.decoder(feat) - symlog(obs)) ** 2).sum(-1)  # [B, T]
+        rew = self.reward.loss(feat, reward)                            # [B, T]
+        con = F.binary_cross_entropy_with_logits(self.cont(feat).squeeze(-1), cont, reduction="none")
+        pred = (recon + rew + con).mean()
+
+        dyn, rep = kl_losses(post["logits"], prior["logits"], self.cfg.free_nats)
+        loss = self.cfg.pred_scale * pred + self.cfg.dyn_scale * dyn + self.cfg.rep_scale * rep
+
+        with torch.no_grad():
+            metrics = {
+                "wm_loss": loss.item(), "wm_pred": pred.item(), "wm_dyn": dyn.item(), "wm_rep": rep.item(),
+                "wm_kl": categorical_kl(post["logits"], prior["logits"]).mean().item(),
+                "wm_recon": recon.mean().item(), "wm_reward_nll": rew.mean().item(),
+                "wm_cont_nll": con.mean().item(),
+                "wm_reward_mae": (self.reward.mean(feat) - reward).abs().mean().item(),
+            }
+        return loss, post, metrics
+
+    def update(self, batch):
+        """One Adam step on Eq. 8 (lr 1e-4, eps 1e-8, global-norm clip 1000, as DreamerV3)."""
+        loss, post, metrics = self.loss(batch)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        metrics["wm_grad_norm"] = nn.utils.clip_grad_norm_(self.parameters(), self.cfg.wm_clip).item()
+        self.opt.step()
+        return {k: v.detach() for k, v in post.items()}, metrics
