@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import difflib
 import json
+import math
 import re
 import sys
 import time
@@ -59,6 +60,7 @@ class Config:
     eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
     log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
     checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})
+    episode_frames: int = field(default=0, metadata={"help": "truncate episodes after this many env frames (0 = the task's limit, 1000 in DMC)"})
     replay_capacity: int = field(default=1_000_000, metadata={"help": "replay size in stored steps; oldest whole episodes are evicted (FIFO)"})
     compile: bool = field(default=False, metadata={"help": "torch.compile the update functions (optional speed-up)"})
     # ---- world model (DreamerV3, Appendix A) ----
@@ -205,7 +207,7 @@ def validate(cfg: Config) -> None:
                  "n_c", "n_p", "plan_horizon", "cem_iters", "cem_samples", "cem_elites", "mppi_iters",
                  "mppi_samples", "mppi_elites", "mppi_horizon"):
         need(getattr(c, name) >= 1, f"--{name} must be >= 1 (got {getattr(c, name)})")
-    for name in ("prefill", "eval_episodes", "imag_starts", "mppi_policy_samples", "train_ratio", "free_nats",
+    for name in ("prefill", "eval_episodes", "episode_frames", "imag_starts", "mppi_policy_samples", "train_ratio", "free_nats",
                  "pred_scale", "dyn_scale", "rep_scale", "eta", "div_scale", "cst_scale", "slow_critic_scale"):
         need(getattr(c, name) >= 0, f"--{name} must be >= 0 (got {getattr(c, name)})")
     for name in ("checkpoint_every_s", "wm_lr", "wm_eps", "wm_clip", "actor_lr", "critic_lr", "ac_eps", "ac_clip",
@@ -430,15 +432,387 @@ class Replay:
             self.add_episode(ep)
 
 
-# ---- Algorithm 1: the training loop (below) ----
+# =============================================================================================
+# 4. Acting in the environment (Algorithm 1, lines 19-35)
+# =============================================================================================
 
-def main(argv=None):
-    # Placeholder until the training loop lands: parse, create the logdir, write config.json.
-    cfg, args = parse_args(argv)
+class Acting:
+    """Keeps the online posterior s_t ~ q(o_t) (line 21) and asks the planner for a_t (lines 22-32)."""
+
+    def __init__(self, wm, planner, action_dim, device):
+        self.wm, self.planner, self.action_dim, self.device = wm, planner, action_dim, device
+        self.reset()
+
+    def reset(self):
+        self.state, self.prev_action = None, torch.zeros(1, self.action_dim, device=self.device)
+        self.planner.reset()
+
+    @torch.no_grad()
+    def __call__(self, obs, generator):
+        is_first = torch.tensor([self.state is None], device=self.device)
+        state = self.wm.rssm.initial(1) if self.state is None else self.state
+        embed = self.wm.embed(obs[None].to(self.device))                         # [1, E]
+        self.state, _ = self.wm.rssm.obs_step(state, self.prev_action, embed, is_first, generator)
+        action, info = self.planner.act(self.state, generator)                   # [A]
+        self.prev_action = action[None]
+        return action.cpu(), info
+
+
+class EpisodeRecorder:
+    """Collects one episode in the replay format (section 3: row t holds what arrives with o_t)."""
+
+    def __init__(self, obs, action_dim):
+        self.rows = {"obs": [obs], "action": [torch.zeros(action_dim)], "reward": [0.0],
+                     "is_first": [True], "cont": [1.0]}
+        self.ret = 0.0
+
+    def add(self, obs, action, reward, discount):
+        for k, v in zip(("obs", "action", "reward", "is_first", "cont"), (obs, action, reward, False, discount)):
+            self.rows[k].append(v)
+        self.ret += reward
+
+    def __len__(self):
+        return len(self.rows["obs"]) - 1
+
+    def episode(self):
+        r = self.rows
+        return {"obs": torch.stack(r["obs"]), "action": torch.stack(r["action"]).float(),
+                "reward": torch.tensor(r["reward"], dtype=torch.float32),
+                "is_first": torch.tensor(r["is_first"]), "cont": torch.tensor(r["cont"], dtype=torch.float32)}
+
+
+def evaluate(env, acting, episodes, generator, record=False, video_size=64):
+    """Run `episodes` full episodes with the planner (Algorithm 1 uses it for evaluation too).
+
+    With record=True, the first episode also keeps the preference probabilities and the chosen
+    prompt at every step (for Fig. 7, 8, 15 analogues) and the rendered frames (for the video).
+    """
+    returns, trace = [], {"probs": [], "prompt": [], "frames": []}
+    for i in range(episodes):
+        obs, done, ret = env.reset(), False, 0.0
+        acting.reset()
+        while not done:
+            action, info = acting(obs, generator)
+            if record and i == 0:
+                if "probs" in info:
+                    trace["probs"].append(info["probs"].cpu())
+                    trace["prompt"].append(info["prompt"].cpu())
+                trace["frames"].append(env.render(video_size))
+            obs, reward, done, _ = env.step(action)
+            ret += reward
+        returns.append(ret)
+    return returns, trace
+
+
+# =============================================================================================
+# 5. Checkpoints, metrics and pictures
+# =============================================================================================
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def save_checkpoint(path, wm, agent, replay, counters, generators):
+    """Everything needed to continue the run, written atomically (temp file + rename)."""
+    ckpt = {
+        "wm": wm.state_dict(), "wm_opt": wm.opt.state_dict(),
+        "agent": agent.state_dict(), "actor_opt": agent.actor_opt.state_dict(),
+        "critic_opt": agent.critic_opt.state_dict(), "replay": replay.state_dict(),
+        "counters": dict(counters), "torch_rng": torch.get_rng_state(),
+        "generators": {k: g.get_state() for k, g in generators.items()},
+    }
+    if torch.cuda.is_available():
+        ckpt["cuda_rng"] = torch.cuda.get_rng_state_all()
+    tmp = Path(str(path) + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)   # atomic on POSIX: a crash leaves either the old or the new file, never half
+
+
+def load_checkpoint(path, wm, agent, replay, generators, device):
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}: the run stopped before its first checkpoint")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+        wm.load_state_dict(ckpt["wm"]), wm.opt.load_state_dict(ckpt["wm_opt"])
+        agent.load_state_dict(ckpt["agent"]), agent.actor_opt.load_state_dict(ckpt["actor_opt"])
+        agent.critic_opt.load_state_dict(ckpt["critic_opt"])
+        replay.load_state_dict(ckpt["replay"])
+        torch.set_rng_state(ckpt["torch_rng"].cpu())
+        for k, g in generators.items():
+            g.set_state(ckpt["generators"][k].cpu())
+        if "cuda_rng" in ckpt and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["cuda_rng"]])
+        return ckpt["counters"]
+    except Exception as e:   # truncated file, wrong sizes, another project's file ...
+        raise RuntimeError(f"checkpoint {path} cannot be loaded ({type(e).__name__}: {e})") from None
+
+
+def read_metrics(path):
+    """metrics.jsonl -> list of dicts (a torn last line, from a crash mid-write, is skipped)."""
+    rows = []
+    if Path(path).is_file():
+        for line in Path(path).read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    return rows
+
+
+def make_plots(logdir, unit_names, trace=None):
+    """plots/learning_curve.png, plots/losses.png and, from an evaluation trace, the preference
+    pictures (Fig. 7, 8, 15 analogues) and videos/eval.mp4 (Fig. 13 analogue)."""
+    import plots
+    logdir = Path(logdir)
+    rows = read_metrics(logdir / "metrics.jsonl")
+    curve = lambda key: ([r["env_steps"] for r in rows if key in r], [r[key] for r in rows if key in r])
+    plots.line_plot({"train episode": curve("episode_return"), "eval (planner)": curve("eval_return_mean")},
+                    "Episode return", "env frames", "return", logdir / "plots" / "learning_curve.png")
+    plots.line_plot({k: curve(k) for k in ("wm_recon", "wm_reward_nll", "wm_kl", "wm_loss")},
+                    "World-model losses", "env frames", "loss", logdir / "plots" / "losses.png")
+    if trace and trace["prompt"]:
+        prompt = torch.stack(trace["prompt"])                                   # [T, U] chosen prompts
+        probs = torch.stack(trace["probs"])                                     # [T, U] pi_phi1(s_t)
+        freq = prompt.mean(0)                                                   # [U] selection frequency
+        top = freq.topk(min(8, len(unit_names))).indices.tolist()
+        plots.bar_plot([unit_names[i] for i in top], [freq[i].item() for i in top],
+                       "Most frequently selected control units (Fig. 7)", logdir / "plots" / "preferences_top8.png")
+        plots.bar_plot(unit_names, freq.tolist(), "Selection frequency of every control unit (Fig. 15)",
+                       logdir / "plots" / "preferences_all.png", highlight=set(top))
+        plots.heatmap(probs[:100], unit_names, "Bernoulli probabilities over the first 100 steps (Fig. 8)",
+                      "step", logdir / "plots" / "preferences_time.png")
+    if trace and trace["frames"]:
+        selected = trace["prompt"] or [None] * len(trace["frames"])
+        frames = [plots.prompt_panel(f, unit_names, s.tolist(), height=256) if s is not None else f
+                  for f, s in zip(trace["frames"], selected)]
+        plots.write_video(frames, logdir / "videos" / "eval.mp4")
+
+
+# =============================================================================================
+# 6. Algorithm 1: the training loop
+# =============================================================================================
+
+def env_options(cfg):
+    """The make_env arguments that come from the config (everything but task and seed)."""
+    return dict(obs=cfg.obs, action_repeat=cfg.action_repeat, size=cfg.size, units=cfg.units,
+                max_frames=cfg.episode_frames)
+
+
+def build(cfg, env):
+    """World model, FOCUS agent and planner for `env`, on cfg.device."""
+    from focus import Focus
+    from planner import make_planner
+    from world_model import WorldModel
+    device = torch.device(cfg.device)
+    prior = parse_prior_logits(cfg.prior_logits)
+    unknown = sorted(set(prior) - set(env.unit_names))
+    if unknown:
+        raise ValueError(f"--prior_logits names {unknown} are not control units of {cfg.task}; "
+                         f"valid names: {', '.join(env.unit_names)}")
+    prior_logits = [prior.get(name, 0.0) for name in env.unit_names]
+    wm = WorldModel(env.obs_shape, env.action_dim, cfg).to(device)
+    agent = Focus(wm.rssm.feat_dim, env.action_dim, env.control_units, cfg, prior_logits).to(device)
+    # (the optimisers were created with the modules; .to() moves parameters in place, so they still match)
+    return wm, agent, make_planner(cfg, wm, agent)
+
+
+def update(cfg, wm, agent, replay, generators, device):
+    """Algorithm 1 lines 3-16, once: a world-model step (Eq. 8) then an actor-critic step (Eq. 5)."""
+    batch = replay.sample(cfg.batch_size, cfg.batch_length, generators["cpu"])
+    batch = {k: v.to(device) for k, v in batch.items()}
+    t0 = time.perf_counter()
+    post, metrics = wm.update(batch)                                   # lines 5-6
+    t1 = time.perf_counter()
+    metrics.update(agent.update(wm, post, generators["model"]))        # lines 8-16
+    t2 = time.perf_counter()
+    for k, v in metrics.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise NonFiniteLoss(f"{k} became {v}")
+    metrics["ms_wm_update"], metrics["ms_ac_update"] = 1000 * (t1 - t0), 1000 * (t2 - t1)
+    return metrics
+
+
+def mean_metrics(history):
+    """Average a list of metric dicts; list-valued metrics (per-unit frequencies) elementwise."""
+    out = {}
+    for k in history[0]:
+        vals = [h[k] for h in history if k in h]
+        out[k] = ([sum(x) / len(vals) for x in zip(*vals)] if isinstance(vals[0], list) else sum(vals) / len(vals))
+    return out
+
+
+def train(cfg, resume=False):
+    import envs
+    from tqdm import tqdm
     logdir = Path(cfg.logdir)
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
+                  "model": torch.Generator(device=device).manual_seed(cfg.seed + 1)}  # latents, prompts, actions
+    env_kwargs = env_options(cfg)
+    probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)
+    wm, agent, planner = build(cfg, probe)
+    replay = Replay(cfg.replay_capacity)
+    counters = {"env_steps": 0, "episodes": 0, "updates": 0, "updates_due": 0.0, "wall_s": 0.0,
+                "next_log": 0, "next_eval": cfg.eval_every}
+    if resume:
+        counters = load_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, generators, device)
+        # lines written after the checkpoint describe frames that will now be collected again
+        rows = [r for r in read_metrics(logdir / "metrics.jsonl") if r["env_steps"] <= counters["env_steps"]]
+        (logdir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        print(f"resumed {logdir} at {counters['env_steps']} env frames, {counters['updates']} updates")
     logdir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, logdir / "config.json")
-    print(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True))
+
+    # NOTE (not in the paper): the training env is seeded by (seed, episodes so far), so a resumed run
+    # continues with fresh, reproducible episodes (a simulator state cannot be saved mid-episode).
+    env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_kwargs)
+    acting = Acting(wm, planner, env.action_dim, device)
+    metrics_file = open(logdir / "metrics.jsonl", "a")
+    history, episode_returns = [], []
+    safe = dict(counters)            # counters as of the last finished episode (what a checkpoint keeps)
+    session_start, start_steps = time.time(), counters["env_steps"]
+    start_wall = session_start - counters["wall_s"]     # wall_s counts over resumes
+    last_ckpt, last_log = time.time(), (time.time(), counters["env_steps"])
+    bar = tqdm(total=cfg.steps, initial=counters["env_steps"], unit="frame", dynamic_ncols=True,
+               desc=f"{cfg.task} {cfg.planner}")
+
+    def checkpoint():
+        safe["wall_s"] = time.time() - start_wall
+        save_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, safe, generators)
+
+    def log(extra=None):
+        """One metrics.jsonl line: counters, speed, the mean of every metric since the last line."""
+        nonlocal last_log
+        now = time.time()
+        row = {"step": counters["updates"], "env_steps": counters["env_steps"], "wall_s": now - start_wall,
+               "fps": (counters["env_steps"] - last_log[1]) / max(now - last_log[0], 1e-9),
+               "fps_run": (counters["env_steps"] - start_steps) / max(now - session_start, 1e-9),
+               "episodes": counters["episodes"], "replay_steps": len(replay)}
+        if history:
+            row.update(mean_metrics(history))
+            row["updates_per_s"] = len(history) / max(now - last_log[0], 1e-9)
+        if episode_returns:
+            row["episode_return"] = sum(episode_returns) / len(episode_returns)
+        row.update(extra or {})
+        metrics_file.write(json.dumps(row) + "\n")
+        metrics_file.flush()
+        history.clear(), episode_returns.clear()
+        counters["next_log"] = counters["env_steps"] + cfg.log_every
+        last_log = (now, counters["env_steps"])
+
+    try:
+        # prefill (line 1) is made of whole random episodes: the planner takes over at the first
+        # episode that starts after `prefill` frames
+        obs = env.reset()
+        rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
+        while counters["env_steps"] < cfg.steps:
+            # ---- lines 20-33: act (random actions during prefill, line 1) ----
+            if use_planner:
+                action, _ = acting(obs, generators["model"])
+            else:
+                action = torch.rand(env.action_dim, generator=generators["cpu"]) * 2 - 1
+            obs, reward, done, info = env.step(action)
+            rec.add(obs, action, reward, info["discount"])
+            counters["env_steps"] += cfg.action_repeat
+            bar.update(cfg.action_repeat)
+
+            # ---- lines 3-17: train_ratio replayed steps per env frame ----
+            if counters["env_steps"] >= cfg.prefill and replay.num_episodes:
+                counters["updates_due"] += cfg.action_repeat * cfg.train_ratio / (cfg.batch_size * cfg.batch_length)
+                while counters["updates_due"] >= 1:
+                    history.append(update(cfg, wm, agent, replay, generators, device))
+                    counters["updates"] += 1
+                    counters["updates_due"] -= 1
+            if counters["env_steps"] >= counters["next_log"]:
+                log()
+
+            # ---- line 35: the finished episode goes into the replay buffer ----
+            if done:
+                replay.add_episode(rec.episode())
+                counters["episodes"] += 1
+                episode_returns.append(rec.ret)
+                bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{history[-1]['wm_loss']:.2f}",
+                                "actor": f"{history[-1]['actor_loss']:.2f}"} if history else {}))
+                obs = env.reset()
+                rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
+                acting.reset()
+                if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
+                    result = run_eval(cfg, wm, agent, generators, env_kwargs)
+                    while counters["next_eval"] <= counters["env_steps"]:
+                        counters["next_eval"] += cfg.eval_every
+                    bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
+                    log(result)
+                safe = dict(counters)
+                if time.time() - last_ckpt > cfg.checkpoint_every_s:
+                    checkpoint()
+                    last_ckpt = time.time()
+        # ---- the end: final evaluation with pictures, final checkpoint ----
+        bar.close()
+        safe = dict(counters)
+        final = run_eval(cfg, wm, agent, generators, env_kwargs, record=True)
+        trace = final.pop("trace")
+        log(final)
+        checkpoint()
+        metrics_file.close()
+        make_plots(logdir, probe.unit_names, trace)
+        print(f"done: {counters['env_steps']} env frames, {counters['updates']} updates, "
+              f"{time.time() - start_wall:.0f} s; eval return {final['eval_return_mean']:.1f}; outputs in {logdir}")
+        return final
+    except KeyboardInterrupt:
+        bar.close()
+        checkpoint()   # counters of the last finished episode: the unfinished one is collected again
+        print(f"\ninterrupted: checkpoint written to {logdir / 'checkpoint.pt'} at {safe['env_steps']} env frames; "
+              f"continue with: python train.py --resume {logdir}", file=sys.stderr)
+        raise SystemExit(130)
+    except NonFiniteLoss as e:
+        bar.close()
+        kept = logdir / "checkpoint.pt"
+        where = f"the last good checkpoint {kept} is kept" if kept.is_file() else "no checkpoint had been written yet"
+        print(f"\nstopping: {e} at {counters['env_steps']} env frames (update {counters['updates']}); {where}",
+              file=sys.stderr)
+        raise SystemExit(1)
+
+
+def run_eval(cfg, wm, agent, generators, env_kwargs, record=False):
+    """Evaluation episodes with the planner, on their own env (same seed every time: comparable)."""
+    import envs
+    from planner import make_planner
+    env = envs.make_env(cfg.task, seed=cfg.seed + 10_000, **env_kwargs)
+    acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
+    returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generators["model"], record=record)
+    mean = sum(returns) / len(returns)
+    std = (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5
+    out = {"eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns}
+    if record:
+        out["trace"] = trace
+    return out
+
+
+def main(argv=None):
+    cfg, args = parse_args(argv)
+    if args.eval:
+        import envs
+        env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
+        wm, agent, _ = build(cfg, env)
+        try:
+            load_checkpoint(Path(args.eval) / "checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
+                            {"cpu": torch.Generator(), "model": torch.Generator(device=cfg.device)}, cfg.device)
+        except (FileNotFoundError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(2)
+        gens = {"model": torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)}
+        result = run_eval(cfg, wm, agent, gens, env_options(cfg), record=True)
+        make_plots(args.eval, env.unit_names, result.pop("trace"))
+        (Path(args.eval) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+        print(f"eval return {result['eval_return_mean']:.1f} +- {result['eval_return_std']:.1f} "
+              f"over {len(result['eval_returns'])} episodes; plots and video in {args.eval}")
+        return result
+    if args.resume and not (Path(args.resume) / "checkpoint.pt").is_file():
+        print(f"error: no checkpoint.pt in {args.resume}: nothing to resume", file=sys.stderr)
+        raise SystemExit(2)
+    return train(cfg, resume=bool(args.resume))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,298 @@
+"""DeepMind Control Suite tasks behind a tiny tensor API.
+
+What this file is for (DESIGN.md section 7): the FOCUS paper evaluates on DeepMind Control (DMC)
+tasks such as humanoid walk and dog trot (Section 4). Everything else in this codebase speaks torch
+tensors, while dm_control speaks NumPy arrays and `dm_env.TimeStep`s. This file is the border between
+the two: arrays come in from dm_control and leave as tensors (`torch.as_tensor`), actions come in
+as tensors and leave as arrays. Nothing here imports NumPy; the conversions use tensor/array methods.
+
+It also defines the *control units* of the paper (Section 3.2, footnote 1): "each control unit
+corresponds to a subset of action dimensions for a specific functional component (e.g. a joint in a
+humanoid robot)". The preference policy samples one Bernoulli per control unit.
+
+Borrowed from DreamerV3's DMC wrapper: action repeat with summed rewards, camera 2 for the quadruped
+domain, actions in [-1, 1] rescaled to the action spec, and `discount` from dm_env passed on so that
+the continue head can tell a true terminal (0.0) from a time limit (1.0).
+
+Usage:
+    env = make_env("humanoid_walk")                      # state observations, action repeat 2
+    obs = env.reset()                                    # float32 tensor (67,)
+    obs, reward, done, info = env.step(torch.zeros(env.action_dim))
+"""
+
+import difflib
+import math
+import os
+import re
+
+# Headless rendering. Must be set before dm_control (and with it MuJoCo's GL backend) is imported.
+# `setdefault` leaves a user's choice (e.g. MUJOCO_GL=osmesa) alone.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cv2  # noqa: E402  (imported after MUJOCO_GL on purpose)
+import torch  # noqa: E402
+from dm_control import suite  # noqa: E402
+from dm_control.mujoco.wrapper.mjbindings import enums  # noqa: E402
+from dm_control.rl.control import PhysicsError  # noqa: E402
+
+
+# ---------------------------------------------------------------------------------------------
+# Task names
+# ---------------------------------------------------------------------------------------------
+
+# dm_control names a task by a (domain, task) pair, e.g. ("ball_in_cup", "catch"). We name it by one
+# string "domain_task". Both halves may contain '_' ("ball_in_cup", "swingup_sparse"), so a name is
+# never split on '_': we look it up in this table built from the known pairs instead.
+_TASKS = {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
+assert len(_TASKS) == len(suite.ALL_TASKS), "two (domain, task) pairs share one name"
+
+# Camera used for pixel observations and render(). Camera 0 of most domains is a tracking camera that
+# shows the whole body; the quadruped's camera 0 is far away, so DreamerV3 uses camera 2 there.
+_CAMERA = {"quadruped": 2}
+
+
+def list_tasks():
+    """All DMC suite task names as 'domain_task' strings, sorted (e.g. 'humanoid_walk')."""
+    return sorted(_TASKS)
+
+
+# ---------------------------------------------------------------------------------------------
+# Control units (Section 3.2, footnote 1)
+# ---------------------------------------------------------------------------------------------
+
+# An actuator name that ends in an axis suffix ("right_hip_x") or in digits right after a letter
+# ("right_shoulder1") drives one axis of a multi-axis joint; the stem ("right_hip") names the joint.
+# The stem must end in a letter, so "motor_0" (swimmer: the index of a *different* link) is left alone.
+_AXIS_SUFFIX = re.compile(r"^(.*[A-Za-z])(_[xyz]|[0-9]+)$")
+
+
+def group_control_units(action_names, drives_joint=None):
+    """Group action dimensions into control units, one unit per joint.
+
+    action_names: actuator names in action order.
+    drives_joint: optional list of bools, True where the actuator drives a joint (not a tendon).
+    Returns (units, unit_names): units is a list of lists of action indices, in order of first
+    appearance; every index appears exactly once. A stem shared by a single actuator keeps the
+    actuator's own name, so domains where nothing groups keep one unit per actuator.
+
+    Example (humanoid): 'right_hip_x', 'right_hip_z', 'right_hip_y' at indices 3, 4, 5 become the unit
+    'right_hip' = [3, 4, 5]; 'right_shoulder1', 'right_shoulder2' become 'right_shoulder'.
+    """
+    # NOTE (not in the paper): the paper's humanoid experiments use one unit per action dimension and
+    # only say a unit *may* span several; this name rule is our reading of "a joint in a humanoid".
+    stems = []
+    for i, name in enumerate(action_names):
+        match = _AXIS_SUFFIX.match(name)
+        # NOTE (not in the paper): tendon actuators (point_mass 't1', 't2') are never grouped: their
+        # digits count tendons, not axes of one joint.
+        if match is None or (drives_joint is not None and not drives_joint[i]):
+            stems.append(name)
+        else:
+            stems.append(match.group(1))
+    order = list(dict.fromkeys(stems))  # unique stems, first-appearance order
+    units = [[i for i, s in enumerate(stems) if s == stem] for stem in order]
+    unit_names = [stem if len(unit) > 1 else action_names[unit[0]] for stem, unit in zip(order, units)]
+    return units, unit_names
+
+
+# ---------------------------------------------------------------------------------------------
+# Construction: validate every argument first, so that nothing is half-created
+# ---------------------------------------------------------------------------------------------
+
+
+def make_env(task, obs="state", action_repeat=2, size=64, seed=0, units="action", max_frames=0):
+    """Create a DMC task as an `Env`.
+
+    task:          'domain_task', e.g. 'humanoid_walk', 'ball_in_cup_catch', 'dog_trot' (see list_tasks()).
+    obs:           'state' (float32 vector, the suite's observation dict flattened) or
+                   'pixels' (uint8 [3, size, size] image).
+    action_repeat: simulator control steps per env.step; rewards are summed over them.
+    size:          image side for 'pixels' and the default of render().
+    seed:          seeds the task's random stream (initial states, targets).
+    units:         'action' (one control unit per action dimension, the paper's default) or
+                   'joint' (actuators of one joint form one unit; see group_control_units).
+    max_frames:    if > 0, end (truncate) every episode after this many simulator control steps,
+                   e.g. for short test runs; 0 keeps the task's own limit (1000 for DMC).
+    """
+    if not isinstance(task, str) or task not in _TASKS:
+        close = difflib.get_close_matches(str(task), list(_TASKS), n=5)
+        hint = f" Did you mean one of {close}?" if close else ""
+        raise ValueError(f"unknown task {task!r}.{hint} Call envs.list_tasks() for all valid names.")
+    if obs not in ("state", "pixels"):
+        raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
+        raise ValueError(f"action_repeat must be an int >= 1, got {action_repeat!r}")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"size must be an int >= 1, got {size!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+    if units not in ("action", "joint"):
+        raise ValueError(f"units must be 'action' or 'joint', got {units!r}")
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 0:
+        raise ValueError(f"max_frames must be an int >= 0, got {max_frames!r}")
+    return Env(task, obs, action_repeat, size, seed, units, max_frames)
+
+
+class Env:
+    """One DMC task. Observations and actions are torch tensors (on the CPU).
+
+    reset() -> obs
+    step(action) -> (obs, reward, done, info)
+        obs:    float32 [obs_dim] for 'state', uint8 [3, size, size] for 'pixels'
+        reward: python float, summed over the action_repeat simulator steps
+        done:   True at the end of the episode (time limit, true terminal, or PhysicsError)
+        info:   {'discount': dm_env's discount (0.0 on a true terminal, 1.0 otherwise),
+                 'physics_error': True when the simulation diverged and ended the episode}
+    """
+
+    def __init__(self, task, obs, action_repeat, size, seed, units, max_frames=0):
+        # Use make_env(), which validates the arguments; this constructor trusts them.
+        domain, task_name = _TASKS[task]
+        self.task, self.domain = task, domain
+        self.obs_kind, self.action_repeat, self.size, self.seed = obs, action_repeat, size, seed
+        # The wrapped dm_control environment, for what this wrapper does not expose (physics, specs).
+        self.dmc = suite.load(domain, task_name, task_kwargs={"random": seed})
+        self.camera = _CAMERA.get(domain, 0)
+        physics = self.dmc.physics
+
+        # Observations: the suite hands out an OrderedDict of arrays; its key order (the order of
+        # observation_spec()) fixes where each entry lands in the flat state vector.
+        obs_spec = self.dmc.observation_spec()
+        self.obs_keys = list(obs_spec.keys())
+        if obs == "state":
+            self.obs_shape = (sum(math.prod(spec.shape) for spec in obs_spec.values()),)
+        else:
+            self.obs_shape = (3, size, size)
+
+        # Actions: the agent always acts in [-1, 1]; the spec's bounds (float64 tensors [A]) map it
+        # onto what the simulator expects.
+        spec = self.dmc.action_spec()
+        self.action_dim = int(spec.shape[0])
+        # (.tolist(): the spec's arrays are read-only, which torch.as_tensor would warn about.)
+        self._low = torch.tensor(spec.minimum.tolist(), dtype=torch.float64).reshape(self.action_dim)
+        self._high = torch.tensor(spec.maximum.tolist(), dtype=torch.float64).reshape(self.action_dim)
+        # Skip the (then identity) map when the spec is [-1, 1], so such actions pass through bit-exact.
+        self._rescale = bool(((self._low != -1.0) | (self._high != 1.0)).any())
+        self.action_names = [physics.model.id2name(i, "actuator") for i in range(self.action_dim)]
+
+        # Control units: lists of action indices that the preference policy switches on and off together.
+        if units == "action":
+            self.control_units = [[i] for i in range(self.action_dim)]
+            self.unit_names = list(self.action_names)
+        else:
+            drives_joint = [int(t) == enums.mjtTrn.mjTRN_JOINT for t in physics.model.actuator_trntype]
+            self.control_units, self.unit_names = group_control_units(self.action_names, drives_joint)
+
+        self._obs = None  # last observation handed out; None until reset()
+        self._done = True  # step() needs a reset() first
+        self.max_frames, self._frames = max_frames, 0
+
+    # -----------------------------------------------------------------------------------------
+    # The episode loop
+    # -----------------------------------------------------------------------------------------
+
+    def reset(self):
+        """Start a new episode and return its first observation.
+
+        The task's random stream is not re-seeded: episode k of a seed is the same on every run,
+        but episodes 1 and 2 of one env differ (as in dm_control).
+        """
+        timestep = self.dmc.reset()
+        self._obs = self._observe(timestep)
+        self._done, self._frames = False, 0
+        return self._obs
+
+    def step(self, action):
+        """Apply `action` (tensor or sequence, shape [action_dim], values in [-1, 1]) for action_repeat steps."""
+        if self._done:
+            raise RuntimeError("the episode is over (or never started): call reset() before step()")
+        ctrl = self._to_control(action)  # NumPy float64 array [A], handed straight to dm_control
+
+        reward, discount, timestep = 0.0, 1.0, None
+        for _ in range(self.action_repeat):
+            try:
+                timestep = self.dmc.step(ctrl)
+            except PhysicsError:
+                # The simulation diverged (NaN/huge state). End the episode, not the training run.
+                # NOTE (not in the paper): the returned obs is the last one this Env handed out (after
+                # a divergence the physics state cannot be observed or rendered), the reward is that of
+                # the sub-steps that succeeded, and discount stays 1.0: a blow-up is a truncation,
+                # not a terminal state of the task, so the continue head should not learn it as one.
+                self._done = True
+                return self._obs, reward, True, {"discount": discount, "physics_error": True}
+            reward += float(timestep.reward)
+            discount = float(timestep.discount)
+            self._frames += 1
+            if timestep.last():  # time limit (1000 control steps in DMC) or a true terminal
+                self._done = True
+                break
+            if self.max_frames and self._frames >= self.max_frames:  # our own time limit: a truncation
+                self._done = True
+                break
+        self._obs = self._observe(timestep)
+        return self._obs, reward, self._done, {"discount": discount, "physics_error": False}
+
+    def render(self, size=None):
+        """RGB image of the current state from the observation camera: uint8 tensor [size, size, 3]."""
+        size = self.size if size is None else size
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"size must be an int >= 1, got {size!r}")
+        # MuJoCo renders into an offscreen buffer of fixed size (640x480 unless the model says otherwise).
+        # NOTE (not in the paper): larger images are rendered at the largest square that fits and
+        # upscaled with OpenCV, so that render(512) for videos works on every domain.
+        vis = self.dmc.physics.model.vis.global_
+        side = min(size, int(vis.offwidth), int(vis.offheight))
+        image = self.dmc.physics.render(height=side, width=side, camera_id=self.camera)  # array (side, side, 3)
+        if side != size:
+            image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+        # dm_control returns a vertically flipped *view* (negative strides), which torch cannot wrap:
+        # .copy() makes it a plain contiguous array first.
+        return torch.as_tensor(image.copy(), dtype=torch.uint8)  # (size, size, 3)
+
+    def close(self):
+        """Free the simulator and its rendering context."""
+        self.dmc.close()
+
+    def __repr__(self):
+        return (f"Env(task={self.task!r}, obs={self.obs_kind!r}, action_repeat={self.action_repeat}, "
+                f"obs_shape={self.obs_shape}, action_dim={self.action_dim})")
+
+    # -----------------------------------------------------------------------------------------
+    # Plumbing: the tensor <-> array border
+    # -----------------------------------------------------------------------------------------
+
+    def _observe(self, timestep):
+        """dm_env TimeStep -> observation tensor."""
+        if self.obs_kind == "pixels":
+            return self.render(self.size).permute(2, 0, 1).contiguous()  # (H, W, 3) -> (3, H, W)
+        # Each entry is an array of shape () (e.g. head_height), (n,) or more; flatten and concatenate
+        # in observation_spec() order. The cast to float32 copies, so nothing aliases dm_control memory.
+        parts = [torch.as_tensor(timestep.observation[key], dtype=torch.float32).reshape(-1)
+                 for key in self.obs_keys]
+        return torch.cat(parts)  # (obs_dim,)
+
+    def _to_control(self, action):
+        """Validate an agent action in [-1, 1] and turn it into the simulator's control array."""
+        try:
+            if isinstance(action, torch.Tensor):
+                a = action.detach().to(device="cpu", dtype=torch.float64)
+            else:
+                a = torch.as_tensor(action, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"action must be a tensor or sequence of numbers of shape "
+                             f"({self.action_dim},), got {type(action).__name__}: {err}") from None
+        if tuple(a.shape) != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},) for {self.task}, "
+                             f"got shape {tuple(a.shape)}")
+        if not bool(torch.isfinite(a).all()):
+            bad = torch.nonzero(~torch.isfinite(a)).flatten().tolist()
+            raise ValueError(f"action has non-finite values (NaN or inf) at indices {bad}")
+        a = a.clamp(-1.0, 1.0)
+        # NOTE (not in the paper): as DreamerV3 does, [-1, 1] is mapped linearly onto the spec's
+        # [low, high]. For almost every task that is [-1, 1] itself (the identity); the quadruped's
+        # lift/extend actuators ([-1, 1.1] and [-0.8, 0.8]) are the exception, and a tanh policy could
+        # not reach their full range otherwise. (lqr's "unbounded" spec, +-1e10, would be mapped too:
+        # no FOCUS experiment uses lqr.)
+        if self._rescale:
+            a = self._low + (a + 1.0) * 0.5 * (self._high - self._low)  # (A,)
+        return a.numpy()

@@ -1,0 +1,742 @@
+"""Tests for focus.py: Eq. 3-5 and the pieces of Algorithm 1 lines 8-16.
+
+Read top to bottom: first the literal references (the paper's sums written as plain Python loops
+over indices, with python floats and `math`), then one section per assignment, then the agent
+(prompts, imagination, gradient flow, a toy problem it must learn, determinism).
+
+Assignment markers (`pytest -m diversity_loss` etc.): diversity_loss, consistency_loss,
+lambda_return, select_best, straight_through.
+"""
+
+import copy
+import dataclasses
+import math
+
+import pytest
+import torch
+
+import focus
+from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk,
+                   lambda_return, select_best, straight_through_bernoulli, take)
+from train import Config
+from world_model import WorldModel
+
+OBS_DIM, ACTION_DIM = 5, 3
+UNITS = [[0], [1], [2]]  # one control unit per action dimension
+
+
+# ==============================================================================================
+# Literal references: the equations as loops over their indices (python floats and math)
+# ==============================================================================================
+
+def kl_normal_py(m1, s1, m2, s2):
+    """KL(N(m1, s1^2) || N(m2, s2^2)) for python floats."""
+    return math.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5
+
+
+def diversity_literal(mean, std, u):
+    """Eq. 3 with the indicators I(u=1), I(u=0); nested lists [N_c][B][D]; mean over B."""
+    N_c, B, D = len(mean), len(mean[0]), len(mean[0][0])
+    total = 0.0
+    for b in range(B):
+        loss_b = 0.0
+        for i in range(D):
+            inner = 0.0
+            for n in range(N_c):
+                for k in range(N_c):
+                    selected_n = 1.0 if u[n][b][i] == 1 else 0.0
+                    unselected_k = 1.0 if u[k][b][i] == 0 else 0.0
+                    inner += selected_n * unselected_k * kl_normal_py(
+                        mean[n][b][i], std[n][b][i], mean[k][b][i], std[k][b][i])
+            loss_b += -inner
+        total += loss_b
+    return total / B
+
+
+def consistency_literal(mean, std, u):
+    """Eq. 4 with the indicators I(u=0) I(u=0); nested lists [N_c][B][D]; mean over B."""
+    N_c, B, D = len(mean), len(mean[0]), len(mean[0][0])
+    total = 0.0
+    for b in range(B):
+        for j in range(D):
+            for n in range(N_c):
+                for k in range(N_c):
+                    unselected_n = 1.0 if u[n][b][j] == 0 else 0.0
+                    unselected_k = 1.0 if u[k][b][j] == 0 else 0.0
+                    total += unselected_n * unselected_k * kl_normal_py(
+                        mean[n][b][j], std[n][b][j], mean[k][b][j], std[k][b][j])
+    return total / B
+
+
+def pairwise_literal_torch(mean, std, u, kind):
+    """Eq. 3 or Eq. 4 as scalar torch loops, for autograd: I(u=1) read as u, I(u=0) as 1 - u,
+    and the second distribution of every KL detached (sg), as DESIGN.md section 9 says."""
+    N_c, B, D = mean.shape
+    total = torch.zeros(())
+    for b in range(B):
+        for i in range(D):
+            for n in range(N_c):
+                for k in range(N_c):
+                    m1, s1 = mean[n, b, i], std[n, b, i]
+                    m2, s2 = mean[k, b, i].detach(), std[k, b, i].detach()
+                    kl = torch.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5
+                    if kind == "div":
+                        total = total - u[n, b, i] * (1 - u[k, b, i]) * kl
+                    else:
+                        total = total + (1 - u[n, b, i]) * (1 - u[k, b, i]) * kl
+    return total / B
+
+
+def lambda_return_literal(reward, value, cont, gamma, lam):
+    """R_t = r_t + gamma c_t ((1 - lam) v_{t+1} + lam R_{t+1}), R_H = v_H; lists [H][B], value [H+1][B]."""
+    H, B = len(reward), len(reward[0])
+    out = [[0.0] * B for _ in range(H)]
+    for b in range(B):
+        R = value[H][b]
+        for t in reversed(range(H)):
+            R = reward[t][b] + gamma * cont[t][b] * ((1 - lam) * value[t + 1][b] + lam * R)
+            out[t][b] = R
+    return out
+
+
+def monte_carlo_literal(reward, value, cont, gamma):
+    """lam = 1 written directly: sum_j (prod_{m<j} gamma c_m) r_j + (prod_m gamma c_m) v_H."""
+    H, B = len(reward), len(reward[0])
+    out = [[0.0] * B for _ in range(H)]
+    for b in range(B):
+        for t in range(H):
+            G, disc = 0.0, 1.0
+            for j in range(t, H):
+                G += disc * reward[j][b]
+                disc *= gamma * cont[j][b]
+            out[t][b] = G + disc * value[H][b]
+    return out
+
+
+# ==============================================================================================
+# Shared set-up
+# ==============================================================================================
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These tensors are tiny: one intra-op thread is much faster (and steadier) than several on
+    a shared 2-core machine. Restored afterwards so that other test modules are not affected."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def small_cfg(**kw):
+    base = dict(deter=32, hidden=32, stoch_groups=4, stoch_classes=4, horizon=5, imag_starts=0,
+                n_c=4, batch_size=4, batch_length=8)
+    base.update(kw)
+    return dataclasses.replace(Config(), **base)
+
+
+def random_batch(B, T, gen):
+    obs = torch.randn(B, T, OBS_DIM, generator=gen)
+    action = torch.rand(B, T, ACTION_DIM, generator=gen) * 2 - 1
+    reward = torch.randn(B, T, generator=gen)
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    return dict(obs=obs, action=action, reward=reward, is_first=is_first, cont=torch.ones(B, T))
+
+
+def make_models(cfg, seed=0, units=UNITS, prior_logits=None):
+    """World model + agent built under `seed`, and posterior states [B, T, ...] from one wm.update."""
+    torch.manual_seed(seed)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    agent = Focus(wm.rssm.feat_dim, ACTION_DIM, units, cfg, prior_logits)
+    post, _ = wm.update(random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(seed)))
+    return wm, agent, post
+
+
+def flat_start(post):
+    return {k: v.detach().flatten(0, 1) for k, v in post.items()}   # [B*T, ...]
+
+
+def random_inputs(seed, N_c=4, B=3, D=5):
+    g = torch.Generator().manual_seed(seed)
+    mean = torch.rand(N_c, B, D, generator=g) * 2 - 1
+    std = torch.rand(N_c, B, D, generator=g) * 0.9 + 0.1
+    u = (torch.rand(N_c, B, D, generator=g) < 0.5).float()
+    return mean, std, u
+
+
+def grads_of(fn, mean, std, u):
+    m, s, uu = (x.clone().requires_grad_(True) for x in (mean, std, u))
+    fn(m, s, uu).backward()
+    return m.grad, s.grad, uu.grad
+
+
+# ==============================================================================================
+# Eq. 3: diversity loss
+# ==============================================================================================
+
+@pytest.mark.diversity_loss
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_diversity_loss_matches_literal_triple_sum(seed):
+    mean, std, u = random_inputs(seed)
+    want = diversity_literal(mean.tolist(), std.tolist(), u.tolist())
+    got = diversity_loss(mean, std, u)
+    assert got.shape == ()
+    assert got.item() == pytest.approx(want, rel=1e-5, abs=1e-5)
+    assert want < 0   # a sum of KLs with a minus sign: these random inputs have selected/unselected pairs
+
+
+@pytest.mark.diversity_loss
+def test_diversity_loss_all_selected_or_none_selected_is_zero():
+    mean, std, _ = random_inputs(5)
+    for u in (torch.ones_like(mean), torch.zeros_like(mean)):   # no (selected, unselected) pair anywhere
+        assert diversity_loss(mean, std, u).item() == pytest.approx(0.0, abs=1e-7)
+
+
+@pytest.mark.diversity_loss
+@pytest.mark.parametrize("hard", [True, False])
+def test_diversity_loss_gradients_match_literal(hard):
+    mean, std, u = random_inputs(7)
+    if not hard:   # a soft u in (0, 1): the indicator read as u (DESIGN.md section 9)
+        u = torch.rand(u.shape, generator=torch.Generator().manual_seed(8))
+        want = pairwise_literal_torch(mean, std, u, "div").item()
+        assert diversity_loss(mean, std, u).item() == pytest.approx(want, rel=1e-5, abs=1e-6)
+    got = grads_of(diversity_loss, mean, std, u)
+    ref = grads_of(lambda m, s, uu: pairwise_literal_torch(m, s, uu, "div"), mean, std, u)
+    for name, g, r in zip(("mean", "std", "u"), got, ref):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-6, msg=f"d L_div / d {name}")
+        assert r.abs().sum() > 0
+
+
+@pytest.mark.diversity_loss
+def test_diversity_loss_second_kl_argument_carries_no_gradient():
+    # N_c = 2, one batch row, one dimension: u_0 = 1, u_1 = 0, so the only pair is (n=0, k=1) and
+    # candidate 1 appears only as the second (sg) argument of the KL.
+    mean = torch.tensor([[[0.3]], [[-0.4]]], requires_grad=True)   # [2, 1, 1]
+    std = torch.tensor([[[0.5]], [[0.8]]], requires_grad=True)
+    u = torch.tensor([[[1.0]], [[0.0]]])
+    diversity_loss(mean, std, u).backward()
+    assert mean.grad[1].item() == 0.0 and std.grad[1].item() == 0.0
+    assert mean.grad[0].item() != 0.0 and std.grad[0].item() != 0.0
+    # the sign: L_div = -KL(pi_0 || sg pi_1); pushing mean_0 away from mean_1 lowers the loss
+    assert mean.grad[0].item() < 0   # mean_0 > mean_1: increasing mean_0 increases the KL
+
+
+@pytest.mark.diversity_loss
+@pytest.mark.straight_through
+def test_diversity_loss_gradient_reaches_straight_through_u():
+    mean, std, _ = random_inputs(11)
+    p = torch.rand(mean.shape, generator=torch.Generator().manual_seed(12)).requires_grad_(True)
+    u = straight_through_bernoulli(p, torch.Generator().manual_seed(13))
+    diversity_loss(mean, std, u).backward()
+    assert p.grad is not None and p.grad.abs().sum() > 0
+    # du/dp is the identity, so dL/dp is the literal dL/du at the sampled (hard) u
+    hard = u.detach().round()
+    _, _, ref = grads_of(lambda m, s, uu: pairwise_literal_torch(m, s, uu, "div"), mean, std, hard)
+    torch.testing.assert_close(p.grad, ref, rtol=1e-4, atol=1e-6)
+
+
+# ==============================================================================================
+# Eq. 4: consistency loss
+# ==============================================================================================
+
+@pytest.mark.consistency_loss
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_consistency_loss_matches_literal_triple_sum(seed):
+    mean, std, u = random_inputs(seed)
+    want = consistency_literal(mean.tolist(), std.tolist(), u.tolist())
+    got = consistency_loss(mean, std, u)
+    assert got.shape == ()
+    assert got.item() == pytest.approx(want, rel=1e-5, abs=1e-5)
+    assert want > 0
+
+
+@pytest.mark.consistency_loss
+def test_consistency_loss_n_equals_k_pairs_contribute_zero():
+    mean, std, _ = random_inputs(4, N_c=1)
+    # one candidate, nothing selected: only n == k pairs, KL(p || p) = 0
+    assert consistency_loss(mean, std, torch.zeros_like(mean)).item() == pytest.approx(0.0, abs=1e-6)
+    # two identical candidates: every pair is KL(p || p)
+    two = lambda x: torch.cat([x, x])
+    assert consistency_loss(two(mean), two(std), torch.zeros(2, *mean.shape[1:])).item() == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.consistency_loss
+def test_consistency_loss_only_dims_unselected_by_both_count():
+    mean, std, u = random_inputs(9, N_c=2, B=2, D=4)
+    u[:] = 0.0
+    u[0, :, 1] = 1.0   # dim 1: selected by candidate 0 -> no pair where both are unselected
+    u[:, :, 3] = 1.0   # dim 3: selected by both
+    base = consistency_loss(mean, std, u).item()
+    mean2, std2 = mean.clone(), std.clone()
+    mean2[0, :, [1, 3]], mean2[1, :, [1, 3]] = 0.9, -0.9   # far apart on the dims that do not count
+    std2[0, :, [1, 3]], std2[1, :, [1, 3]] = 0.15, 0.7
+    assert consistency_loss(mean2, std2, u).item() == pytest.approx(base, rel=1e-6)
+    # changing a dimension both leave unselected does change it
+    mean3 = mean.clone()
+    mean3[0, :, 0] += 0.5
+    assert consistency_loss(mean3, std, u).item() != pytest.approx(base, rel=1e-3)
+    # and no gradient reaches the dimensions that do not count (up to the rounding of the n == k
+    # self-pair KL(p || p) of the candidate that leaves dim 1 unselected)
+    m, s = mean.clone().requires_grad_(True), std.clone().requires_grad_(True)
+    consistency_loss(m, s, u).backward()
+    assert m.grad[:, :, [1, 3]].abs().max() < 1e-6 and s.grad[:, :, [1, 3]].abs().max() < 1e-6
+    assert m.grad[:, :, [0, 2]].abs().sum() > 0
+
+
+@pytest.mark.consistency_loss
+@pytest.mark.parametrize("hard", [True, False])
+def test_consistency_loss_gradients_match_literal(hard):
+    mean, std, u = random_inputs(17)
+    if not hard:
+        u = torch.rand(u.shape, generator=torch.Generator().manual_seed(18))
+        want = pairwise_literal_torch(mean, std, u, "cst").item()
+        assert consistency_loss(mean, std, u).item() == pytest.approx(want, rel=1e-5, abs=1e-6)
+    got = grads_of(consistency_loss, mean, std, u)
+    ref = grads_of(lambda m, s, uu: pairwise_literal_torch(m, s, uu, "cst"), mean, std, u)
+    for name, g, r in zip(("mean", "std", "u"), got, ref):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-6, msg=f"d L_cst / d {name}")
+        assert r.abs().sum() > 0
+
+
+@pytest.mark.consistency_loss
+@pytest.mark.straight_through
+def test_consistency_loss_gradient_reaches_straight_through_u():
+    mean, std, _ = random_inputs(21)
+    p = torch.rand(mean.shape, generator=torch.Generator().manual_seed(22)).requires_grad_(True)
+    u = straight_through_bernoulli(p, torch.Generator().manual_seed(23))
+    consistency_loss(mean, std, u).backward()
+    hard = u.detach().round()
+    _, _, ref = grads_of(lambda m, s, uu: pairwise_literal_torch(m, s, uu, "cst"), mean, std, hard)
+    assert p.grad.abs().sum() > 0
+    torch.testing.assert_close(p.grad, ref, rtol=1e-4, atol=1e-6)
+
+
+# ==============================================================================================
+# lambda-return (the V^lambda of Eq. 5)
+# ==============================================================================================
+
+def lambda_inputs(H=6, B=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    reward = torch.randn(H, B, generator=g)
+    value = torch.randn(H + 1, B, generator=g)
+    cont = torch.rand(H, B, generator=g) * 0.5 + 0.5
+    cont[2, 1] = 0.0   # an episode end in the middle of trajectory 1
+    cont[4, 0] = 0.0
+    return reward, value, cont
+
+
+@pytest.mark.lambda_return
+@pytest.mark.parametrize("lam", [0.95, 0.5, 0.0, 1.0])
+def test_lambda_return_matches_literal_recursion(lam):
+    reward, value, cont = lambda_inputs()
+    gamma = 0.9
+    got = lambda_return(reward, value, cont, gamma, lam)
+    assert got.shape == reward.shape
+    want = torch.tensor(lambda_return_literal(reward.tolist(), value.tolist(), cont.tolist(), gamma, lam))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.lambda_return
+def test_lambda_return_lam1_is_discounted_monte_carlo_with_bootstrap():
+    reward, value, cont = lambda_inputs(seed=1)
+    got = lambda_return(reward, value, cont, 0.97, 1.0)
+    want = torch.tensor(monte_carlo_literal(reward.tolist(), value.tolist(), cont.tolist(), 0.97))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.lambda_return
+def test_lambda_return_lam0_is_one_step_td():
+    reward, value, cont = lambda_inputs(seed=2)
+    got = lambda_return(reward, value, cont, 0.8, 0.0)
+    H, B = reward.shape
+    for t in range(H):
+        for b in range(B):
+            want = reward[t, b].item() + 0.8 * cont[t, b].item() * value[t + 1, b].item()
+            assert got[t, b].item() == pytest.approx(want, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.lambda_return
+def test_lambda_return_episode_end_cuts_the_future():
+    reward, value, cont = lambda_inputs(seed=3)
+    got = lambda_return(reward, value, cont, 0.9, 0.95)
+    assert got[2, 1].item() == pytest.approx(reward[2, 1].item(), abs=1e-6)   # c = 0: R_t = r_t
+    # and nothing after step 2 reaches R_0 of trajectory 1
+    r = reward.clone().requires_grad_(True)
+    v = value.clone().requires_grad_(True)
+    lambda_return(r, v, cont, 0.9, 0.95)[0, 1].backward()
+    assert r.grad[3:, 1].abs().max() == 0 and v.grad[3:, 1].abs().max() == 0
+    assert r.grad[:3, 1].abs().min() > 0
+
+
+@pytest.mark.lambda_return
+def test_lambda_return_is_differentiable_in_reward_and_value():
+    # the actor back-propagates V^lambda through the dynamics, so the return must keep the graph
+    H, gamma, lam = 4, 0.9, 0.7
+    reward = torch.zeros(H, 1, requires_grad=True)
+    value = torch.zeros(H + 1, 1, requires_grad=True)
+    cont = torch.full((H, 1), 0.8)
+    lambda_return(reward, value, cont, gamma, lam)[0, 0].backward()
+    assert reward.grad[0, 0].item() == pytest.approx(1.0)
+    # dR_0/dv_H = gamma c_{H-1} * prod_{t < H-1} gamma c_t lam
+    want = gamma * 0.8 * (gamma * 0.8 * lam) ** (H - 1)
+    assert value.grad[H, 0].item() == pytest.approx(want, rel=1e-5)
+    assert value.grad[0, 0].item() == 0.0   # v(s_0) is not part of any R_t
+
+
+# ==============================================================================================
+# select_best (Algorithm 1 line 14) and take
+# ==============================================================================================
+
+@pytest.mark.select_best
+def test_select_best_picks_argmax_and_is_not_differentiated():
+    values = torch.tensor([[0.1, 5.0, -1.0, 0.2],
+                           [0.3, 2.0, -2.0, 0.1],
+                           [0.2, 1.0, -0.5, 0.9]], requires_grad=True)   # [N_c=3, B=4]
+    best = select_best(values)
+    assert best.tolist() == [1, 0, 2, 2]
+    assert best.shape == (4,)
+    assert not best.dtype.is_floating_point
+    assert not best.requires_grad and best.grad_fn is None
+
+
+@pytest.mark.select_best
+def test_take_gathers_candidate_per_trajectory():
+    N_c, B, F = 3, 4, 2
+    x = (100 * torch.arange(N_c)[:, None, None] + 10 * torch.arange(B)[None, :, None]
+         + torch.arange(F)[None, None, :]).float()                          # x[n, b, f] = 100n + 10b + f
+    index = torch.tensor([2, 0, 1, 2])
+    got = take(x, index)
+    assert got.shape == (B, F)
+    for b in range(B):
+        for f in range(F):
+            assert got[b, f].item() == 100 * index[b].item() + 10 * b + f
+    # [N_c, B] without trailing dims, and the gradient goes to the chosen entries only
+    v = torch.randn(N_c, B, requires_grad=True)
+    take(v, index).sum().backward()
+    want = torch.zeros(N_c, B)
+    want[index, torch.arange(B)] = 1.0
+    assert torch.equal(v.grad, want)
+
+
+@pytest.mark.select_best
+def test_imagination_keeps_the_candidate_with_highest_value():
+    cfg = small_cfg(horizon=3)
+    wm, agent, post = make_models(cfg)
+    with torch.no_grad():   # a critic whose values differ between states (its output layer starts at 0)
+        agent.critic.net[-1].weight.normal_(0.0, 0.3)
+    calls = []
+    real_value = agent.value
+
+    def recording_value(feat):
+        v = real_value(feat)
+        calls.append((feat.detach().clone(), v.detach().clone()))
+        return v
+    agent.value = recording_value
+    start = flat_start(post)
+    traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
+    N = start["deter"].shape[0]
+    step_calls = [c for c in calls if c[0].dim() == 3]          # the [N_c, N, F] candidate evaluations
+    assert len(step_calls) == cfg.horizon
+    for t, (feat_c, v_c) in enumerate(step_calls):
+        assert v_c.shape == (cfg.n_c, N)
+        best = v_c.argmax(0)
+        torch.testing.assert_close(traj["value"][t + 1].detach(), v_c.max(0).values)
+        torch.testing.assert_close(traj["feat"][t + 1].detach(), feat_c[best, torch.arange(N)])
+        assert (best != 0).any()   # not just the first candidate
+
+
+# ==============================================================================================
+# Straight-through Bernoulli prompts (Section 3.3), Gumbel top-k (Appendix C.7), prior logits
+# ==============================================================================================
+
+@pytest.mark.straight_through
+def test_straight_through_bernoulli_values_gradient_and_frequency():
+    p = torch.tensor([0.05, 0.3, 0.5, 0.7, 0.95])
+    M = 20000
+    probs = p.repeat(M, 1).requires_grad_(True)                      # [M, 5]
+    u = straight_through_bernoulli(probs, torch.Generator().manual_seed(0))
+    assert u.shape == probs.shape
+    hard = u.detach().round()
+    assert torch.all((hard == 0) | (hard == 1))
+    assert (u.detach() - hard).abs().max() < 1e-6                    # values are 0/1 up to rounding
+    w = torch.randn(M, 5, generator=torch.Generator().manual_seed(1))
+    (u * w).sum().backward()
+    torch.testing.assert_close(probs.grad, w)                        # d sum(u w) / dp = w
+    freq = hard.mean(0)
+    se = (p * (1 - p) / M).sqrt()
+    assert ((freq - p).abs() < 4 * se + 1e-4).all(), (freq, p)
+
+
+@pytest.mark.straight_through
+def test_straight_through_bernoulli_generator_repeatable():
+    probs = torch.full((64, 7), 0.5)
+    a = straight_through_bernoulli(probs, torch.Generator().manual_seed(3))
+    b = straight_through_bernoulli(probs, torch.Generator().manual_seed(3))
+    c = straight_through_bernoulli(probs, torch.Generator().manual_seed(4))
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+@pytest.mark.straight_through
+def test_preference_policy_sample_expands_units_to_action_dims():
+    cfg = small_cfg()
+    units = [[0, 1], [2], [3, 4, 5]]
+    F = 20
+    torch.manual_seed(0)
+    pref = PreferencePolicy(F, units, 6, cfg)
+    feat = torch.randn(200, F, generator=torch.Generator().manual_seed(1))
+    u, u_units, probs = pref.sample(feat, torch.Generator().manual_seed(2))
+    assert u.shape == (200, 6) and u_units.shape == (200, 3) and probs.shape == (200, 3)
+    torch.testing.assert_close(probs, torch.sigmoid(pref.logits(feat)))
+    for j, dims in enumerate(units):
+        for i in dims:
+            assert torch.equal(u[:, i], u_units[:, j])
+    hard = u_units.detach().round()
+    assert ((hard == 0) | (hard == 1)).all()
+    assert 0 < hard.mean() < 1                                        # both values occur
+    # gradients pass through u to pi_phi1 (not stopped at u, Section 3.3)
+    (u * torch.arange(1.0, 7.0)).sum().backward()
+    assert pref.net[0].weight.grad is not None and pref.net[0].weight.grad.abs().sum() > 0
+
+
+def test_gumbel_topk_selects_exactly_k_units():
+    U = 10
+    units = [[i] for i in range(U)]
+    for frac in (0.25, 0.1, 0.5):
+        cfg = small_cfg(prompt="gumbel_topk", topk_frac=frac)
+        torch.manual_seed(0)
+        agent = Focus(20, U, units, cfg)
+        feat = torch.randn(300, 20, generator=torch.Generator().manual_seed(1))
+        u, u_units, probs = agent.prompt(feat, torch.Generator().manual_seed(2))
+        k = math.ceil(frac * U)
+        counts = u_units.detach().round().sum(-1)
+        assert torch.all(counts == k), (frac, counts.unique())
+        assert torch.equal(u, u_units)                                 # one unit per dim here
+        assert (u_units.detach() - u_units.detach().round()).abs().max() < 1e-6
+
+
+def test_gumbel_topk_with_k1_samples_the_softmax():
+    # Gumbel-max: argmax(logits + Gumbel noise) ~ Categorical(softmax(logits))
+    logits = torch.tensor([2.0, 0.0, -1.0, 0.5])
+    M = 20000
+    u = gumbel_topk(logits.expand(M, 4), 1, torch.Generator().manual_seed(0))
+    freq = u.detach().round().mean(0)
+    p = logits.softmax(-1)
+    se = (p * (1 - p) / M).sqrt()
+    assert ((freq - p).abs() < 4 * se).all(), (freq, p)
+
+
+def test_prior_logits_shift_selection_frequency():
+    cfg = small_cfg()
+    feat_dim = 20
+    feat = torch.randn(4000, feat_dim, generator=torch.Generator().manual_seed(1))
+    torch.manual_seed(0)
+    agent = Focus(feat_dim, ACTION_DIM, UNITS, cfg, prior_logits=[4.0, -4.0, 0.0])
+    torch.manual_seed(0)
+    plain = Focus(feat_dim, ACTION_DIM, UNITS, cfg)
+    _, u_units, probs = agent.prompt(feat, torch.Generator().manual_seed(2))
+    freq = u_units.detach().round().mean(0)
+    assert freq[0] > 0.9 and freq[1] < 0.1, freq
+    _, _, plain_probs = plain.prompt(feat, torch.Generator().manual_seed(2))
+    torch.testing.assert_close(probs[:, 2], plain_probs[:, 2])         # a zero prior changes nothing
+    assert (probs[:, 0] > plain_probs[:, 0]).all() and (probs[:, 1] < plain_probs[:, 1]).all()
+
+
+# ==============================================================================================
+# The agent: preference off, imagination shapes, gradient flow, learning, determinism
+# ==============================================================================================
+
+def test_preference_off_is_a_flat_actor():
+    cfg = small_cfg(preference="off")
+    wm, agent, post = make_models(cfg)
+    assert agent.n_c == 1
+    start = flat_start(post)
+    N, F, H = start["deter"].shape[0], wm.rssm.feat_dim, cfg.horizon
+    assert agent.prompt(wm.rssm.feat(start)) == (None, None, None)
+    traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
+    assert traj["feat"].shape == (H + 1, N, F)
+    assert traj["value"].shape == (H + 1, N)
+    assert traj["reward"].shape == (H, N) and traj["cont"].shape == (H, N)
+    assert traj["u"] is None
+    assert traj["div"].item() == 0.0 and traj["cst"].item() == 0.0
+    pref_before = copy.deepcopy(agent.preference.state_dict())
+    actor_before = copy.deepcopy(agent.actor.state_dict())
+    metrics = agent.update(wm, post, torch.Generator().manual_seed(1))
+    assert metrics["L_div"] == 0.0 and metrics["L_cst"] == 0.0
+    for key in ("actor_loss", "critic_loss", "imag_return", "policy_entropy"):
+        assert math.isfinite(metrics[key])
+    assert "pref_freq" not in metrics
+    # the (unused) preference policy is not trained; the flat actor is
+    assert all(torch.equal(v, agent.preference.state_dict()[k]) for k, v in pref_before.items())
+    assert any(not torch.equal(v, agent.actor.state_dict()[k]) for k, v in actor_before.items())
+
+
+def test_imagination_shapes_with_four_candidates():
+    cfg = small_cfg(n_c=4)
+    wm, agent, post = make_models(cfg)
+    start = flat_start(post)
+    N, F, H, D = start["deter"].shape[0], wm.rssm.feat_dim, cfg.horizon, ACTION_DIM
+    traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
+    assert traj["feat"].shape == (H + 1, N, F)
+    assert traj["value"].shape == (H + 1, N)
+    assert traj["reward"].shape == (H, N)
+    assert traj["cont"].shape == (H, N)
+    assert traj["u"].shape == (H, N, D)
+    assert not traj["u"].requires_grad                                 # chosen prompts are detached
+    hard = traj["u"].round()
+    assert ((hard == 0) | (hard == 1)).all() and (traj["u"] - hard).abs().max() < 1e-6
+    torch.testing.assert_close(traj["feat"][0], wm.rssm.feat(start))  # starts at the posterior state
+    first = traj["first"]
+    for key in ("mean", "std", "u"):
+        assert first[key].shape == (cfg.n_c, N, D)
+    assert first["u_units"].shape == first["probs"].shape == (cfg.n_c, N, len(UNITS))
+    assert traj["div"].shape == () and traj["cst"].shape == ()
+    assert traj["div"].item() <= 0 <= traj["cst"].item()
+    # the returns are back-propagated through the dynamics: the trajectory keeps the actor's graph
+    assert traj["feat"][1:].requires_grad and traj["reward"].requires_grad
+
+
+def test_imag_starts_subset():
+    cfg = small_cfg(imag_starts=10)
+    wm, agent, post = make_models(cfg)
+    seen = []
+    real_imagine = agent.imagine
+    agent.imagine = lambda wm_, start, gen=None: seen.append(start["deter"].shape[0]) or real_imagine(wm_, start, gen)
+    agent.update(wm, post, torch.Generator().manual_seed(0))
+    assert seen == [10]
+
+
+def capture_grads_at_actor_step(agent, wm):
+    """Wrap actor_opt.step: record every gradient at the moment of the actor step."""
+    snap = {}
+    real_step = agent.actor_opt.step
+
+    def step(*args, **kwargs):
+        clone = lambda ps: [None if p.grad is None else p.grad.clone() for p in ps]
+        snap["actor"] = clone(agent.actor.parameters())
+        snap["pref"] = clone(agent.preference.parameters())
+        snap["critic"] = clone(agent.critic.parameters())
+        snap["wm"] = clone(wm.parameters())
+        return real_step(*args, **kwargs)
+    agent.actor_opt.step = step
+    return snap
+
+
+def randomise_heads(wm, agent):
+    """Reward and critic output layers start at zero; make them depend on the state."""
+    with torch.no_grad():
+        wm.reward.net[-1].weight.normal_(0.0, 0.1)
+        agent.critic.net[-1].weight.normal_(0.0, 0.1)
+
+
+def test_update_gradient_flow():
+    cfg = small_cfg()
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    wm.zero_grad(set_to_none=True)
+    before = {name: copy.deepcopy(m.state_dict()) for name, m in
+              (("wm", wm), ("actor", agent.actor), ("pref", agent.preference),
+               ("critic", agent.critic), ("slow", agent.slow_critic))}
+    snap = capture_grads_at_actor_step(agent, wm)
+    metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
+    assert all(math.isfinite(v) for v in metrics.values() if isinstance(v, float))
+
+    changed = lambda name, m: any(not torch.equal(v, m.state_dict()[k]) for k, v in before[name].items())
+    # the actor step leaves the world model bit-identical, and writes no gradient into it
+    assert all(torch.equal(v, wm.state_dict()[k]) for k, v in before["wm"].items())
+    assert all(p.grad is None for p in wm.parameters())
+    assert all(g is None for g in snap["wm"])
+    # the actor loss reaches phi2 and phi1 (through u), not the critic
+    assert all(g is not None for g in snap["actor"]) and sum(g.abs().sum() for g in snap["actor"]) > 0
+    assert all(g is not None for g in snap["pref"]) and sum(g.abs().sum() for g in snap["pref"]) > 0
+    assert all(g is None for g in snap["critic"])
+    assert changed("actor", agent.actor) and changed("pref", agent.preference)
+    # the critic is trained; its target is sg(V^lambda): the critic loss adds nothing to the actor's gradients
+    assert changed("critic", agent.critic) and changed("slow", agent.slow_critic)
+    for g_then, p in zip(snap["actor"] + snap["pref"], list(agent.actor.parameters()) + list(agent.preference.parameters())):
+        assert torch.equal(g_then, p.grad)
+    # frozen() gives back requires_grad
+    assert all(p.requires_grad for p in wm.parameters()) and all(p.requires_grad for p in agent.critic.parameters())
+    assert not any(p.requires_grad for p in agent.slow_critic.parameters())
+
+
+def test_return_alone_reaches_the_preference_policy():
+    # without L_div, L_cst and entropy, phi1 still gets a gradient: V^lambda reaches it through the
+    # straight-through u that conditions pi_phi2 (Section 3.3: "we do not stop the gradient at u_n")
+    cfg = small_cfg(div_scale=0.0, cst_scale=0.0, eta=0.0)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    snap = capture_grads_at_actor_step(agent, wm)
+    agent.update(wm, post, torch.Generator().manual_seed(0))
+    assert sum(g.abs().sum() for g in snap["pref"] if g is not None) > 1e-6
+
+
+def test_entropy_term_does_not_reach_phi1_through_u():
+    # H(a_t | s_t, sg(u_t)): with H = 1 the only state of the entropy term is the (detached) start
+    # state, and with zero reward/critic output layers and no L_div / L_cst, phi1 can only get a
+    # gradient from the entropy through u_0 -- which must be stopped.
+    cfg = small_cfg(horizon=1, div_scale=0.0, cst_scale=0.0, eta=1.0)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
+    batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
+    snap = capture_grads_at_actor_step(agent, wm)
+    agent.update(wm, post, torch.Generator().manual_seed(0))
+    assert sum(g.abs().sum() for g in snap["actor"]) > 1e-3            # the entropy does train phi2
+    assert sum(g.abs().sum() for g in snap["pref"] if g is not None) < 1e-6
+
+
+def test_learns_a_toy_latent_problem():
+    """A world model whose next deterministic state is the action itself and whose reward is the
+    mean of that action: the optimum is a = +1 on every dimension, and the imagined reward must
+    rise from ~0 towards 1. NOTE: actor_lr = critic_lr = 1e-3 (30x the default) to learn in ~100
+    updates; div_scale = cst_scale = 0, since in this toy the diversity term works against the
+    optimum (it wants selected dims to differ from unselected ones) and would pull the return down."""
+    D = ACTION_DIM
+    cfg = small_cfg(actor_lr=1e-3, critic_lr=1e-3, div_scale=0.0, cst_scale=0.0)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), D, cfg)
+    agent = Focus(wm.rssm.feat_dim, D, UNITS, cfg)
+
+    def imagine_step(state, action, generator=None):
+        deter = torch.cat([action, torch.zeros(action.shape[0], cfg.deter - D)], -1)   # h' = [a, 0...]
+        return {"deter": deter, "stoch": state["stoch"], "logits": state["logits"]}
+    wm.rssm.imagine_step = imagine_step
+    wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
+    wm.cont_prob = lambda feat: torch.ones(feat.shape[:-1])
+
+    g = torch.Generator().manual_seed(1)
+    B, T = 2, 8
+    stoch = torch.nn.functional.one_hot(torch.randint(0, 4, (B, T, 4), generator=g), 4).float()
+    deter = torch.zeros(B, T, cfg.deter)
+    deter[..., :D] = torch.rand(B, T, D, generator=g) * 2 - 1
+    post = {"deter": deter, "stoch": stoch, "logits": torch.log(0.97 * stoch + 0.01)}
+
+    gen = torch.Generator().manual_seed(2)
+    rewards = [agent.update(wm, post, gen)["imag_reward"] for _ in range(100)]
+    first, last = rewards[0], sum(rewards[-10:]) / 10
+    assert abs(first) < 0.3, first
+    assert last > first + 0.4 and last > 0.6, (first, last)
+    with torch.no_grad():   # the learned interaction policy pushes every dim towards +1, whatever u
+        feat = wm.rssm.feat(flat_start(post))
+        for u in (torch.zeros(feat.shape[0], D), torch.ones(feat.shape[0], D)):
+            mean, _ = agent.policy(feat, u)
+            assert (mean.mean(0) > 0.5).all(), mean.mean(0)
+
+
+def test_update_is_deterministic_under_a_generator():
+    cfg = small_cfg(imag_starts=12)
+    runs = []
+    for scramble in (0, 12345):
+        wm, agent, post = make_models(cfg, seed=0)
+        gen = torch.Generator().manual_seed(7)
+        torch.manual_seed(scramble)   # the global RNG must play no part
+        runs.append(([agent.update(wm, post, gen) for _ in range(3)], agent.state_dict()))
+    (m1, s1), (m2, s2) = runs
+    assert m1 == m2
+    assert all(torch.equal(v, s2[k]) for k, v in s1.items())
+    # and a different generator seed gives a different update
+    wm, agent, post = make_models(cfg, seed=0)
+    assert agent.update(wm, post, torch.Generator().manual_seed(8)) != m1[0]

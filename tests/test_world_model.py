@@ -1,0 +1,709 @@
+"""Tests for world_model.py: symlog/two-hot, Eq. 8's KL terms, the RSSM, the heads, the Eq. 8 loss.
+
+Each equation is checked against a slow, literal transcription written with Python loops over
+scalars (`math`, Python floats), never against a second vectorised torch version: an instructor
+can blank out a function between `# BEGIN ASSIGNMENT` and `# END ASSIGNMENT` and a student must
+match the literal reference. Select the assignment tests with `-m symlog_twohot` or `-m kl_losses`.
+"""
+
+import dataclasses
+import math
+import time
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import envs
+from train import Config
+from world_model import (RSSM, LayerNormGRU, TwoHotHead, WorldModel, kl_losses, symexp, symlog,
+                         twohot)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Run this file's tests on one intra-op thread, and restore the setting afterwards.
+
+    The models here are tiny (32-64 wide): a second thread only adds synchronisation, and when the
+    cores are busy (tests running in parallel) thread spin-waits made one update 100x slower (2 s
+    instead of 20 ms) in our measurements.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def small_cfg(**overrides):
+    """The tiny preset shrunk further, so that every test builds its model in milliseconds."""
+    return dataclasses.replace(Config(), deter=32, hidden=32, stoch_groups=4, stoch_classes=4, **overrides)
+
+
+def random_batch(B, T, obs_shape, action_dim, seed=0):
+    """A [B, T] batch in the layout WorldModel.loss expects, from its own generator."""
+    g = torch.Generator().manual_seed(seed)
+    if len(obs_shape) == 3:
+        obs = torch.randint(0, 256, (B, T, *obs_shape), generator=g, dtype=torch.uint8)
+    else:
+        obs = torch.randn(B, T, *obs_shape, generator=g) * 3
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    return {
+        "obs": obs,                                                          # [B, T, ...]
+        "action": torch.rand(B, T, action_dim, generator=g) * 2 - 1,         # [B, T, A]
+        "reward": torch.rand(B, T, generator=g) * 2,                         # [B, T]
+        "is_first": is_first,                                                # [B, T]
+        "cont": torch.ones(B, T),                                            # [B, T]
+    }
+
+
+# =============================================================================================
+# Literal references: plain Python over scalars
+# =============================================================================================
+
+def symlog_literal(x):
+    return math.copysign(math.log1p(abs(x)), x)
+
+
+def symexp_literal(y):
+    return math.copysign(math.expm1(abs(y)), y)
+
+
+def twohot_literal(x, bins):
+    """One scalar x, a list of ascending bins -> list of K weights."""
+    K = len(bins)
+    w = [0.0] * K
+    if x <= bins[0]:
+        w[0] = 1.0
+    elif x >= bins[-1]:
+        w[K - 1] = 1.0
+    else:
+        for k in range(K - 1):
+            if bins[k] <= x < bins[k + 1]:
+                w[k] = (bins[k + 1] - x) / (bins[k + 1] - bins[k])
+                w[k + 1] = 1.0 - w[k]
+                break
+    return w
+
+
+def log_softmax_literal(row):
+    """A list of logits -> list of log-probabilities (max-subtracted log-sum-exp)."""
+    m = max(row)
+    lse = m + math.log(sum(math.exp(v - m) for v in row))
+    return [v - lse for v in row]
+
+
+def step_kls_literal(post, prior):
+    """post, prior: nested lists [B][T][G][K] of logits -> [B][T] of KL(post || prior) summed over G."""
+    out = []
+    for b in range(len(post)):
+        row = []
+        for t in range(len(post[b])):
+            kl = 0.0
+            for g in range(len(post[b][t])):
+                logp = log_softmax_literal(post[b][t][g])
+                logq = log_softmax_literal(prior[b][t][g])
+                for k in range(len(logp)):
+                    kl += math.exp(logp[k]) * (logp[k] - logq[k])
+            row.append(kl)
+        out.append(row)
+    return out
+
+
+def kl_loss_literal(post, prior, free_nats):
+    """Eq. 8 with free bits: mean over (b, t) of max(free_nats, sum_g KL_g)."""
+    kls = step_kls_literal(post, prior)
+    total, n = 0.0, 0
+    for row in kls:
+        for kl in row:
+            total += max(free_nats, kl)
+            n += 1
+    return total / n
+
+
+# =============================================================================================
+# 1-2. symlog, symexp, twohot
+# =============================================================================================
+
+SCALARS = [0.0, -0.0, 1e-7, -1e-7, 0.3, -0.3, 1.0, -1.0, 2.5, -2.5, 17.0, -17.0, 1e3, -1e3, 1e6, -1e6]
+
+
+@pytest.mark.symlog_twohot
+def test_symlog_matches_literal():
+    got = symlog(torch.tensor(SCALARS, dtype=torch.float64)).tolist()
+    for x, y in zip(SCALARS, got):
+        assert math.isclose(y, symlog_literal(x), rel_tol=1e-12, abs_tol=1e-300), x
+    got32 = symlog(torch.tensor(SCALARS)).tolist()
+    for x, y in zip(SCALARS, got32):
+        assert math.isclose(y, symlog_literal(x), rel_tol=1e-6, abs_tol=1e-12), x
+    assert symlog(torch.tensor(0.0)).item() == 0.0
+
+
+@pytest.mark.symlog_twohot
+def test_symexp_matches_literal():
+    ys = [0.0, 1e-7, -1e-7, 0.3, -0.3, 1.0, -1.0, 5.0, -5.0, 13.8, -13.8]
+    got = symexp(torch.tensor(ys, dtype=torch.float64)).tolist()
+    for y, x in zip(ys, got):
+        assert math.isclose(x, symexp_literal(y), rel_tol=1e-12, abs_tol=1e-300), y
+    assert symexp(torch.tensor(0.0)).item() == 0.0
+
+
+@pytest.mark.symlog_twohot
+def test_symexp_inverts_symlog():
+    x = torch.tensor(SCALARS, dtype=torch.float64)
+    torch.testing.assert_close(symexp(symlog(x)), x, rtol=1e-12, atol=1e-15)
+    x32 = torch.tensor(SCALARS)
+    torch.testing.assert_close(symexp(symlog(x32)), x32, rtol=1e-5, atol=1e-7)
+
+
+UNIFORM_BINS = [-2.0, -1.0, 0.0, 1.0, 2.0]
+NONUNIFORM_BINS = [-3.0, -1.0, -0.5, 0.0, 0.1, 2.0, 10.0]
+
+
+@pytest.mark.symlog_twohot
+@pytest.mark.parametrize("bins, xs", [
+    # exactly on every bin, between bins, below bins[0], above bins[-1]
+    (UNIFORM_BINS, [-2.0, -1.0, 0.0, 1.0, 2.0, 0.25, -1.5, 1.999, -0.001, -5.0, 7.0, -2.0001, 2.0001]),
+    (NONUNIFORM_BINS, [-3.0, -0.5, 0.1, 10.0, -2.0, -0.75, 0.05, 1.0, 9.99, 3.0, -100.0, 100.0]),
+])
+def test_twohot_matches_literal(bins, xs):
+    got = twohot(torch.tensor(xs, dtype=torch.float64), torch.tensor(bins, dtype=torch.float64))
+    assert got.shape == (len(xs), len(bins))
+    for i, x in enumerate(xs):
+        ref = twohot_literal(x, bins)
+        for k in range(len(bins)):
+            assert math.isclose(got[i, k].item(), ref[k], abs_tol=1e-12), (x, k, got[i].tolist(), ref)
+    # float32, as used by the heads
+    got32 = twohot(torch.tensor(xs), torch.tensor(bins))
+    for i, x in enumerate(xs):
+        ref = twohot_literal(x, bins)
+        for k in range(len(bins)):
+            assert math.isclose(got32[i, k].item(), ref[k], abs_tol=1e-5), (x, k)
+
+
+@pytest.mark.symlog_twohot
+def test_twohot_end_bins_are_one_hot():
+    bins = torch.tensor(NONUNIFORM_BINS, dtype=torch.float64)
+    got = twohot(torch.tensor([-1e9, bins[0].item(), bins[-1].item(), 1e9], dtype=torch.float64), bins)
+    assert got[0].tolist() == got[1].tolist() == [1.0] + [0.0] * 6
+    assert got[2].tolist() == got[3].tolist() == [0.0] * 6 + [1.0]
+
+
+@pytest.mark.symlog_twohot
+def test_twohot_2d_shape_and_properties():
+    bins_list = NONUNIFORM_BINS
+    bins = torch.tensor(bins_list, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 5, generator=g, dtype=torch.float64) * 6              # some beyond both ends
+    w = twohot(x, bins)
+    assert w.shape == (3, 5, len(bins_list))
+    for i in range(3):
+        for j in range(5):
+            xij = x[i, j].item()
+            ref = twohot_literal(xij, bins_list)
+            row = w[i, j].tolist()
+            for k in range(len(bins_list)):
+                assert math.isclose(row[k], ref[k], abs_tol=1e-12)
+            assert all(v >= 0.0 for v in row)
+            assert sum(1 for v in row if v > 0.0) <= 2
+            assert math.isclose(sum(row), 1.0, abs_tol=1e-12)
+            clipped = min(max(xij, bins_list[0]), bins_list[-1])
+            assert math.isclose(sum(r * b for r, b in zip(row, bins_list)), clipped, abs_tol=1e-12)
+    # the reward/critic bins: 255, evenly spaced in symlog space on [-20, 20]
+    head_bins = TwoHotHead(4, 8, 1).bins
+    y = symlog(torch.randn(4, 6, generator=g) * 50)
+    w = twohot(y, head_bins)
+    assert w.shape == (4, 6, 255)
+    torch.testing.assert_close(w.sum(-1), torch.ones(4, 6))
+    torch.testing.assert_close((w * head_bins).sum(-1), y, atol=1e-5, rtol=0)
+
+
+# =============================================================================================
+# 3. KL balancing with free bits (Eq. 8)
+# =============================================================================================
+
+# Per (b, t) spread of the prior around the posterior: small -> KL below 1 nat, large -> above.
+SPREADS = [[0.05, 0.3, 2.0], [0.2, 3.0, 0.5]]
+
+
+def kl_case(G=3, K=5, seed=0):
+    """post, prior log-probabilities [2, 3, G, K] whose per-step KLs straddle the 1-nat clip."""
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.randn(2, 3, G, K, generator=g, dtype=torch.float64)
+    spread = torch.tensor(SPREADS, dtype=torch.float64)[:, :, None, None]   # [2, 3, 1, 1]
+    prior_raw = raw + spread * torch.randn(2, 3, G, K, generator=g, dtype=torch.float64)
+    return raw.log_softmax(-1), prior_raw.log_softmax(-1)
+
+
+@pytest.mark.kl_losses
+@pytest.mark.parametrize("free_nats", [1.0, 0.0, 0.5])
+def test_kl_losses_match_literal(free_nats):
+    post, prior = kl_case()
+    dyn, rep = kl_losses(post, prior, free_nats)
+    assert dyn.dim() == 0 and rep.dim() == 0
+    ref = kl_loss_literal(post.tolist(), prior.tolist(), free_nats)
+    assert math.isclose(dyn.item(), ref, rel_tol=1e-9)
+    assert math.isclose(rep.item(), ref, rel_tol=1e-9)
+    # float32 and the default free_nats=1.0
+    if free_nats == 1.0:
+        d32, r32 = kl_losses(post.float(), prior.float())
+        assert math.isclose(d32.item(), ref, rel_tol=1e-5) and math.isclose(r32.item(), ref, rel_tol=1e-5)
+
+
+@pytest.mark.kl_losses
+def test_kl_free_bits_clip_per_step_after_summing_groups():
+    post, prior = kl_case()
+    kls = step_kls_literal(post.tolist(), prior.tolist())        # [B][T]
+    flat = [kl for row in kls for kl in row]
+    assert min(flat) < 1.0 < max(flat), flat                     # the case straddles the clip
+    dyn, _ = kl_losses(post, prior, 1.0)
+    ref = sum(max(1.0, kl) for kl in flat) / len(flat)
+    assert math.isclose(dyn.item(), ref, rel_tol=1e-9)
+
+    # Two wrong readings of "free bits" that the per-step clip must differ from:
+    per_group = 0.0        # clip each group's KL, then sum over groups
+    P, Q = post.tolist(), prior.tolist()
+    for b in range(2):
+        for t in range(3):
+            for g in range(len(P[b][t])):
+                logp, logq = log_softmax_literal(P[b][t][g]), log_softmax_literal(Q[b][t][g])
+                kl_g = sum(math.exp(lp) * (lp - lq) for lp, lq in zip(logp, logq))
+                per_group += max(1.0, kl_g)
+    per_group /= len(flat)
+    after_mean = max(1.0, sum(flat) / len(flat))                  # clip the batch mean
+    assert abs(dyn.item() - per_group) > 0.1, (dyn.item(), per_group)
+    assert abs(dyn.item() - after_mean) > 0.1, (dyn.item(), after_mean)
+
+
+def _grad(out, inp):
+    (g,) = torch.autograd.grad(out, inp, retain_graph=True, allow_unused=True)
+    return torch.zeros_like(inp) if g is None else g
+
+
+@pytest.mark.kl_losses
+def test_kl_losses_gradients_go_where_eq8_says():
+    post, prior = kl_case()
+    post = post.float().requires_grad_()
+    prior = prior.float().requires_grad_()
+    dyn, rep = kl_losses(post, prior, 0.0)   # no clip: every step carries gradient
+    # dyn = KL(sg(q) || p): trains the prior only
+    assert _grad(dyn, post).abs().max().item() == 0.0
+    assert _grad(dyn, prior).abs().max().item() > 1e-4
+    # rep = KL(q || sg(p)): trains the posterior only
+    assert _grad(rep, prior).abs().max().item() == 0.0
+    assert _grad(rep, post).abs().max().item() > 1e-4
+
+
+@pytest.mark.kl_losses
+def test_kl_steps_below_free_nats_get_no_gradient():
+    post, prior = kl_case()
+    kls = step_kls_literal(post.tolist(), prior.tolist())
+    post = post.float().requires_grad_()
+    prior = prior.float().requires_grad_()
+    dyn, rep = kl_losses(post, prior, 1.0)
+    g_dyn, g_rep = _grad(dyn, prior), _grad(rep, post)       # [B, T, G, K]
+    for b in range(2):
+        for t in range(3):
+            if kls[b][t] < 1.0:
+                assert g_dyn[b, t].abs().max().item() == 0.0, (b, t, kls[b][t])
+                assert g_rep[b, t].abs().max().item() == 0.0, (b, t, kls[b][t])
+            else:
+                assert g_dyn[b, t].abs().max().item() > 1e-5, (b, t, kls[b][t])
+                assert g_rep[b, t].abs().max().item() > 1e-5, (b, t, kls[b][t])
+    # all steps below the clip: the loss is the constant free_nats and nothing is trained
+    close_prior = (post.detach() + 1e-3).requires_grad_()
+    dyn, rep = kl_losses(post, close_prior, 1.0)
+    assert dyn.item() == rep.item() == 1.0
+    assert _grad(dyn, close_prior).abs().max().item() == 0.0
+    assert _grad(rep, post).abs().max().item() == 0.0
+
+
+# =============================================================================================
+# 4-5. Straight-through categorical samples and unimix
+# =============================================================================================
+
+def small_rssm(groups=3, classes=5, unimix=0.01, seed=0):
+    torch.manual_seed(seed)
+    return RSSM(embed_dim=8, action_dim=2, deter=16, hidden=16, groups=groups, classes=classes, unimix=unimix)
+
+
+def test_straight_through_sample_values_are_exactly_one_hot():
+    rssm = small_rssm()
+    g = torch.Generator().manual_seed(0)
+    raw = torch.randn(500, 15, generator=g, requires_grad=True)
+    sample = rssm._sample(rssm._dist(raw), generator=g).detach()          # [500, 3, 5]
+    assert sample.shape == (500, 3, 5)
+    assert ((sample == 0) | (sample == 1)).all(), \
+        f"{int(((sample != 0) & (sample != 1)).sum())} entries are neither 0 nor 1 " \
+        f"(max deviation {(sample - sample.round()).abs().max().item():.3g})"
+    assert (sample.sum(-1) == 1).all()
+
+
+def test_straight_through_sample_is_one_hot_up_to_rounding_and_has_gradient():
+    rssm = small_rssm()
+    g = torch.Generator().manual_seed(0)
+    raw = torch.randn(64, 15, generator=g, requires_grad=True)
+    sample = rssm._sample(rssm._dist(raw), generator=g)                   # [64, 3, 5]
+    hard = sample.detach().round()
+    assert ((hard == 0) | (hard == 1)).all() and (hard.sum(-1) == 1).all()
+    torch.testing.assert_close(sample.detach(), hard, atol=1e-6, rtol=0)
+    w = torch.randn(64, 3, 5, generator=g)
+    (grad,) = torch.autograd.grad((sample * w).sum(), raw)
+    assert torch.isfinite(grad).all() and grad.abs().max().item() > 1e-4
+
+
+def test_straight_through_sample_repeatable_with_generator():
+    rssm = small_rssm()
+    logits = rssm._dist(torch.randn(32, 15))
+    a = rssm._sample(logits, generator=torch.Generator().manual_seed(7))
+    b = rssm._sample(logits, generator=torch.Generator().manual_seed(7))
+    c = rssm._sample(logits, generator=torch.Generator().manual_seed(8))
+    assert torch.equal(a, b)
+    assert not torch.equal(a.argmax(-1), c.argmax(-1))
+
+
+def test_straight_through_sample_frequencies_match_probabilities():
+    rssm = small_rssm()
+    raw = torch.tensor([[2.0, 0.0, -1.0, 0.5, 1.0] * 3])                  # [1, 15]
+    raw[0, 5:10] = torch.tensor([0.0, 0.0, 0.0, 0.0, 3.0])
+    logits = rssm._dist(raw)[0]                                           # [3, 5]
+    N = 20000
+    sample = rssm._sample(logits.expand(N, 3, 5), generator=torch.Generator().manual_seed(0)).detach()
+    freq = sample.round().mean(0)                                         # [3, 5]
+    for gi in range(3):
+        for k in range(5):
+            p = math.exp(logits[gi, k].item())
+            assert abs(freq[gi, k].item() - p) < 0.015, (gi, k, freq[gi, k].item(), p)
+
+
+@pytest.mark.parametrize("unimix", [0.01, 0.1])
+def test_unimix_floor_and_normalisation(unimix):
+    G, K = 3, 5
+    rssm = small_rssm(G, K, unimix)
+    g = torch.Generator().manual_seed(0)
+    raw = 100 * torch.randn(64, G * K, generator=g)                       # extreme: softmax saturates
+    logp = rssm._dist(raw)                                                # [64, G, K]
+    assert logp.shape == (64, G, K) and torch.isfinite(logp).all()
+    p = logp.exp()
+    assert p.min().item() >= unimix / K - 1e-7
+    torch.testing.assert_close(p.sum(-1), torch.ones(64, G), atol=1e-5, rtol=0)
+    # literal: (1 - unimix) * softmax(raw_g) + unimix / K, on a few rows
+    for n in range(4):
+        for gi in range(G):
+            row = raw[n, gi * K:(gi + 1) * K].tolist()
+            soft = [math.exp(v) for v in log_softmax_literal(row)]
+            for k in range(K):
+                ref = (1 - unimix) * soft[k] + unimix / K
+                assert math.isclose(p[n, gi, k].item(), ref, rel_tol=1e-4, abs_tol=1e-7)
+
+
+# =============================================================================================
+# 6-7. RSSM: episode starts, shapes, GRU
+# =============================================================================================
+
+def mode_sample(self, logits, generator=None):
+    """A deterministic stand-in for RSSM._sample: the mode, with the same straight-through gradient."""
+    onehot = F.one_hot(logits.argmax(-1), self.classes).to(logits.dtype)
+    probs = logits.exp()
+    return onehot + (probs - probs.detach())
+
+
+def _observe_inputs(B=2, T=10, embed_dim=8, action_dim=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    embed = torch.randn(B, T, embed_dim, generator=g)
+    action = torch.rand(B, T, action_dim, generator=g) * 2 - 1             # non-zero everywhere
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    return embed, action, is_first
+
+
+def test_is_first_mid_sequence_restarts_at_that_step():
+    """t=5 is a fresh start for row 0: its deter, prior and posterior logits at t=5 do not depend on
+    anything before t=5 (the previous action is zeroed), whatever was sampled before."""
+    rssm = small_rssm().eval()
+    embed, action, is_first = _observe_inputs()
+    is_first[0, 5] = True                                                 # row 0 only
+    with torch.no_grad():
+        torch.manual_seed(1)
+        post, prior = rssm.observe(embed, action, is_first)
+        torch.manual_seed(2)
+        fresh_post, fresh_prior = rssm.observe(embed[:, 5:], action[:, 5:], is_first[:, :5].clone())
+    for key in ("deter", "logits"):
+        torch.testing.assert_close(post[key][0, 5], fresh_post[key][0, 0], atol=1e-6, rtol=0)
+        torch.testing.assert_close(prior[key][0, 5], fresh_prior[key][0, 0], atol=1e-6, rtol=0)
+    # row 1 was not reset at t=5: its state carries the history
+    assert (post["deter"][1, 5] - fresh_post["deter"][1, 0]).abs().max().item() > 1e-3
+
+
+def test_is_first_mid_sequence_matches_fresh_sequence_with_deterministic_samples(monkeypatch):
+    monkeypatch.setattr(RSSM, "_sample", mode_sample)
+    rssm = small_rssm().eval()
+    embed, action, is_first = _observe_inputs()
+    is_first[0, 5] = True
+    with torch.no_grad():
+        post, prior = rssm.observe(embed, action, is_first)
+        fresh_post, fresh_prior = rssm.observe(embed[:, 5:], action[:, 5:], is_first[:, :5].clone())
+    for key in ("deter", "stoch", "logits"):
+        torch.testing.assert_close(post[key][0, 5:], fresh_post[key][0], atol=1e-5, rtol=0)
+        torch.testing.assert_close(prior[key][0, 5:], fresh_prior[key][0], atol=1e-5, rtol=0)
+    assert (post["deter"][1, 5:] - fresh_post["deter"][1]).abs().max().item() > 1e-3
+    # and before t=5 the reset changes nothing
+    with torch.no_grad():
+        is_first[0, 5] = False
+        plain_post, _ = rssm.observe(embed, action, is_first)
+    torch.testing.assert_close(post["deter"][:, :5], plain_post["deter"][:, :5], atol=0, rtol=0)
+
+
+def test_rssm_shapes():
+    D, G, K, A, E = 16, 3, 5, 2, 8
+    rssm = small_rssm(G, K)
+    assert rssm.feat_dim == D + G * K
+    init = rssm.initial(4)
+    assert init["deter"].shape == (4, D)
+    assert init["stoch"].shape == init["logits"].shape == (4, G, K)
+    assert torch.equal(init["deter"][0], init["deter"][3])
+    torch.testing.assert_close(init["deter"][0], torch.tanh(rssm.h0))
+    assert ((init["stoch"] == 0) | (init["stoch"] == 1)).all() and (init["stoch"].sum(-1) == 1).all()
+    assert rssm.feat(init).shape == (4, D + G * K)
+    step = rssm.imagine_step(init, torch.zeros(4, A))
+    assert step["deter"].shape == (4, D) and step["stoch"].shape == step["logits"].shape == (4, G, K)
+    embed, action, is_first = _observe_inputs(B=3, T=6, embed_dim=E, action_dim=A)
+    post, prior = rssm.observe(embed, action, is_first)
+    for states in (post, prior):
+        assert states["deter"].shape == (3, 6, D)
+        assert states["stoch"].shape == states["logits"].shape == (3, 6, G, K)
+    assert rssm.feat(post).shape == (3, 6, D + G * K)
+    # the posterior shares h_t with the prior (one GRU step per time step)
+    assert torch.equal(post["deter"], prior["deter"])
+
+
+def test_layernorm_gru_shape_and_update_bias():
+    gru = LayerNormGRU(inp=6, deter=10)
+    x, h = torch.randn(4, 6), torch.rand(4, 10) * 2 - 1
+    assert gru(x, h).shape == (4, 10)
+    # With zero weights every gate pre-activation is LayerNorm(0) = 0: reset = 1/2, candidate
+    # tanh(0) = 0, update = sigmoid(0 - 1); the new state keeps (1 - sigmoid(-1)) of h.
+    with torch.no_grad():
+        gru.linear.weight.zero_()
+    out = gru(x, h)
+    keep = 1 - 1 / (1 + math.exp(1.0))
+    for i in range(4):
+        for j in range(10):
+            assert math.isclose(out[i, j].item(), keep * h[i, j].item(), rel_tol=1e-5, abs_tol=1e-7)
+
+
+# =============================================================================================
+# 8. TwoHotHead
+# =============================================================================================
+
+def test_twohot_head_zero_init_predicts_zero():
+    head = TwoHotHead(inp=6, hidden=8, layers=1)
+    assert head.bins.shape == (255,)
+    assert head.bins[0].item() == -20.0 and head.bins[-1].item() == 20.0
+    feat = torch.randn(5, 7, 6)
+    assert head.mean(feat).shape == (5, 7)
+    assert head.mean(feat).abs().max().item() < 1e-5
+    # uniform over 255 bins at init
+    torch.testing.assert_close(head.loss(feat, torch.zeros(5, 7)), torch.full((5, 7), math.log(255)))
+
+
+def test_twohot_head_loss_matches_literal():
+    torch.manual_seed(0)
+    head = TwoHotHead(inp=6, hidden=8, layers=1)
+    with torch.no_grad():                                  # leave the zero init: a non-uniform output
+        head.net[-1].weight.normal_(0, 1.0)
+        head.net[-1].bias.normal_(0, 1.0)
+    feat = torch.randn(6, 6)
+    targets = torch.tensor([0.0, 1.0, -3.5, 250.0, 1e9, -7e-3])  # 1e9 beyond the bins: clipped
+    loss = head.loss(feat, targets)
+    logits = head.logits(feat).tolist()
+    bins = head.bins.tolist()
+    for i, y in enumerate(targets.tolist()):
+        w = twohot_literal(symlog_literal(y), bins)
+        logp = log_softmax_literal(logits[i])
+        ref = -sum(w[k] * logp[k] for k in range(len(bins)))
+        assert math.isclose(loss[i].item(), ref, rel_tol=1e-4, abs_tol=1e-4), (y, loss[i].item(), ref)
+    # mean: symexp of the expected bin
+    probs = [math.exp(v) for v in log_softmax_literal(logits[0])]
+    ref_mean = symexp_literal(sum(p * b for p, b in zip(probs, bins)))
+    assert math.isclose(head.mean(feat)[0].item(), ref_mean, rel_tol=1e-4, abs_tol=1e-4)
+
+
+# =============================================================================================
+# 9. WorldModel.loss on state observations (Eq. 8)
+# =============================================================================================
+
+METRIC_KEYS = {"wm_loss", "wm_pred", "wm_dyn", "wm_rep", "wm_kl", "wm_recon", "wm_reward_nll", "wm_cont_nll"}
+
+
+def test_world_model_loss_structure_and_eq8_sum():
+    cfg = small_cfg(pred_scale=2.0, dyn_scale=0.3, rep_scale=0.7)  # unequal, so a mix-up shows
+    torch.manual_seed(0)
+    wm = WorldModel((5,), 2, cfg)
+    batch = random_batch(3, 6, (5,), 2)
+    batch["cont"][1, 3] = 0.0
+    loss, post, m = wm.loss(batch)
+    assert loss.dim() == 0 and torch.isfinite(loss) and loss.requires_grad
+    assert METRIC_KEYS <= set(m)
+    assert all(isinstance(m[k], float) and math.isfinite(m[k]) for k in METRIC_KEYS)
+    assert post["deter"].shape == (3, 6, 32)
+    assert post["stoch"].shape == post["logits"].shape == (3, 6, 4, 4)
+    assert math.isclose(loss.item(), 2.0 * m["wm_pred"] + 0.3 * m["wm_dyn"] + 0.7 * m["wm_rep"], rel_tol=1e-5)
+    assert math.isclose(m["wm_loss"], loss.item(), rel_tol=1e-6)
+    assert math.isclose(m["wm_pred"], m["wm_recon"] + m["wm_reward_nll"] + m["wm_cont_nll"], rel_tol=1e-5)
+    assert math.isclose(m["wm_dyn"], m["wm_rep"], rel_tol=1e-6) and m["wm_dyn"] >= cfg.free_nats
+
+    # the prediction terms, literally, from the posterior the loss returned
+    with torch.no_grad():
+        feat = wm.rssm.feat(post)
+        dec = wm.decoder(feat).tolist()                      # [B, T, 5]
+        cont_logit = wm.cont(feat).squeeze(-1).tolist()      # [B, T]
+        reward_logits = wm.reward.logits(feat).tolist()      # [B, T, 255]
+    bins = wm.reward.bins.tolist()
+    recon = rew = con = 0.0
+    for b in range(3):
+        for t in range(6):
+            recon += sum((dec[b][t][i] - symlog_literal(batch["obs"][b, t, i].item())) ** 2 for i in range(5))
+            w = twohot_literal(symlog_literal(batch["reward"][b, t].item()), bins)
+            logp = log_softmax_literal(reward_logits[b][t])
+            rew += -sum(wk * lk for wk, lk in zip(w, logp))
+            c, x = batch["cont"][b, t].item(), cont_logit[b][t]
+            sig = 1 / (1 + math.exp(-x))
+            con += -(c * math.log(sig) + (1 - c) * math.log(1 - sig))
+    assert math.isclose(m["wm_recon"], recon / 18, rel_tol=1e-4)
+    assert math.isclose(m["wm_reward_nll"], rew / 18, rel_tol=1e-4)
+    assert math.isclose(m["wm_cont_nll"], con / 18, rel_tol=1e-4)
+
+
+def test_world_model_update_returns_detached_posterior_and_changes_params():
+    torch.manual_seed(0)
+    wm = WorldModel((5,), 2, small_cfg())
+    before = [p.detach().clone() for p in wm.parameters()]
+    post, m = wm.update(random_batch(3, 6, (5,), 2))
+    assert METRIC_KEYS <= set(m) and math.isfinite(m["wm_grad_norm"])
+    assert all(not v.requires_grad for v in post.values())
+    assert any(not torch.equal(a, p) for a, p in zip(before, wm.parameters()))
+
+
+# =============================================================================================
+# 10. Learning on real data: random-action episodes of DMC cartpole_balance
+# =============================================================================================
+
+def record_episodes(task, n_episodes, seed=0):
+    """Random-action episodes as dicts of [T+1, ...] tensors in the replay layout:
+    action[t] led to obs[t] (zero at t=0), reward[t] arrived with obs[t] (0 at t=0)."""
+    env = envs.make_env(task, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    episodes = []
+    for _ in range(n_episodes):
+        obs, actions, rewards = [env.reset()], [torch.zeros(env.action_dim)], [0.0]
+        done = False
+        while not done:
+            a = torch.rand(env.action_dim, generator=g) * 2 - 1
+            o, r, done, _ = env.step(a)
+            obs.append(o)
+            actions.append(a)
+            rewards.append(r)
+        T1 = len(obs)
+        is_first = torch.zeros(T1, dtype=torch.bool)
+        is_first[0] = True
+        episodes.append({"obs": torch.stack(obs), "action": torch.stack(actions),
+                         "reward": torch.tensor(rewards), "is_first": is_first, "cont": torch.ones(T1)})
+    env.close()
+    return episodes
+
+
+def sample_windows(episodes, B, T, g):
+    """B uniform length-T windows; each window starts from the model's initial state (is_first[:, 0])."""
+    rows = {k: [] for k in episodes[0]}
+    for _ in range(B):
+        ep = episodes[int(torch.randint(len(episodes), (1,), generator=g))]
+        start = int(torch.randint(ep["reward"].shape[0] - T + 1, (1,), generator=g))
+        for k in rows:
+            rows[k].append(ep[k][start:start + T])
+    batch = {k: torch.stack(v) for k, v in rows.items()}                    # [B, T, ...]
+    batch["is_first"] = batch["is_first"].clone()
+    batch["is_first"][:, 0] = True
+    return batch
+
+
+def test_world_model_learns_cartpole_from_random_episodes():
+    t0 = time.perf_counter()
+    episodes = record_episodes("cartpole_balance", 2, seed=0)              # 2 x 501 steps
+    assert episodes[0]["obs"].shape == (501, 5) and episodes[0]["action"].shape == (501, 1)
+    assert episodes[0]["reward"].max().item() > 0.5 and episodes[0]["reward"].min().item() < 0.5
+
+    # wm_lr 3e-4 instead of DreamerV3's 1e-4: the same trend in a third of the updates, to keep the test fast.
+    cfg = dataclasses.replace(Config(), deter=64, hidden=64, stoch_groups=4, stoch_classes=8, wm_lr=3e-4)
+    torch.manual_seed(0)
+    wm = WorldModel((5,), 1, cfg)
+    g = torch.Generator().manual_seed(0)
+    history = []
+    for _ in range(300):
+        _, m = wm.update(sample_windows(episodes, 8, 16, g))
+        history.append(m)
+    first = history[0]
+    last = {k: sum(h[k] for h in history[-20:]) / 20 for k in ("wm_recon", "wm_reward_nll")}
+    elapsed = time.perf_counter() - t0
+    print(f"\ncartpole learning: {elapsed:.1f}s; recon {first['wm_recon']:.3f} -> {last['wm_recon']:.3f}, "
+          f"reward nll {first['wm_reward_nll']:.3f} -> {last['wm_reward_nll']:.3f}")
+    assert all(math.isfinite(h["wm_loss"]) for h in history)
+    assert last["wm_recon"] <= 0.5 * first["wm_recon"], (first["wm_recon"], last["wm_recon"])
+    assert last["wm_reward_nll"] <= 0.5 * first["wm_reward_nll"], (first["wm_reward_nll"], last["wm_reward_nll"])
+
+
+# =============================================================================================
+# 11. Pixels
+# =============================================================================================
+
+def test_world_model_pixels_loss_and_gradients():
+    cfg = small_cfg(cnn_depth=8)
+    torch.manual_seed(0)
+    wm = WorldModel((3, 64, 64), 2, cfg)
+    assert wm.pixels
+    batch = random_batch(2, 8, (3, 64, 64), 2)
+    assert batch["obs"].dtype == torch.uint8
+    loss, post, m = wm.loss(batch)
+    assert torch.isfinite(loss) and METRIC_KEYS <= set(m)
+    loss.backward()
+    for name, p in wm.named_parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all(), name
+    for module in (wm.encoder, wm.decoder):
+        grads = [p.grad for p in module.parameters()]
+        assert all(gr is not None for gr in grads)
+        assert sum(gr.abs().sum().item() for gr in grads) > 0
+    # the first encoder conv and the last decoder conv both train
+    assert wm.encoder.net[0].weight.grad.abs().max().item() > 0
+    assert wm.decoder.net[-1].weight.grad.abs().max().item() > 0
+    with torch.no_grad():
+        feat = wm.rssm.feat(post)
+        out = wm.decoder(feat)
+    assert out.shape == (2, 8, 3, 64, 64)
+    recon = ((out - batch["obs"].float() / 255.0) ** 2).sum((-3, -2, -1)).mean().item()
+    assert math.isclose(m["wm_recon"], recon, rel_tol=1e-4)
+
+
+# =============================================================================================
+# 12. Determinism
+# =============================================================================================
+
+def test_world_model_deterministic_under_seed():
+    cfg = small_cfg()
+    batch = random_batch(3, 6, (5,), 2)
+
+    def build_and_eval(build_seed, loss_seed):
+        torch.manual_seed(build_seed)
+        wm = WorldModel((5,), 2, cfg)
+        torch.manual_seed(loss_seed)
+        loss, _, _ = wm.loss(batch)
+        torch.manual_seed(loss_seed)
+        _, m = wm.update(batch)
+        torch.manual_seed(loss_seed)
+        _, m2 = wm.update(batch)
+        return loss.item(), m["wm_loss"], m2["wm_loss"]
+
+    a, b = build_and_eval(0, 1), build_and_eval(0, 1)
+    assert a == b
+    assert a[0] == a[1]          # update's loss is loss() on the same parameters and RNG
+    assert a[2] != a[1]          # and the step changed the parameters
+    assert build_and_eval(5, 1)[0] != a[0]   # the build seed matters
