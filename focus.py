@@ -98,7 +98,7 @@ def straight_through_bernoulli(probs, generator=None):
     """u ~ Bernoulli(probs) in value, with the gradient of probs: u + p - sg(p) (Section 3.3)."""
     # BEGIN ASSIGNMENT straight_through
     hard = (torch.rand(probs.shape, generator=generator, device=probs.device) < probs).to(probs.dtype)
-    return hard + probs - probs.detach()
+    return hard + (probs - probs.detach())   # brackets: the value stays exactly 0 or 1
     # END ASSIGNMENT straight_through
 
 
@@ -112,7 +112,7 @@ def gumbel_topk(logits, k, generator=None):
     index = (logits - torch.log(-torch.log(u))).topk(k, -1).indices   # [..., k]
     hard = torch.zeros_like(logits).scatter_(-1, index, 1.0)
     probs = logits.softmax(-1)
-    return hard + probs - probs.detach()
+    return hard + (probs - probs.detach())
 
 
 class ReturnNorm(nn.Module):
@@ -307,8 +307,10 @@ class Focus(nn.Module):
         with frozen(wm, self.critic):   # world model and critic are not trained by the actor loss
             traj = self.imagine(wm, start, generator)
             ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)  # [H, N]
-            # the entropy of a_t | s_t, sg(u_t): a second pass with the chosen prompt detached
-            _, std = self.policy(traj["feat"][:-1], traj["u"])                 # [H, N, D]
+            # the entropy of a_t | s_t, sg(u_t): a second pass with the chosen prompt detached.
+            # NOTE (not in the paper): the states are detached too (as DreamerV3 does), so the entropy
+            # bonus shapes the policy at each state and does not push on earlier actions or prompts.
+            _, std = self.policy(traj["feat"][:-1].detach(), traj["u"])        # [H, N, D]
             entropy = normal_entropy(std)                                      # [H, N]
         # continue-weighting: step t counts only if the imagined episode has not ended before it
         weight = torch.cumprod(torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]), 0).detach()

@@ -652,7 +652,11 @@ def train(cfg, resume=False):
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1)}  # latents, prompts, actions
     env_kwargs = env_options(cfg)
     probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)
-    wm, agent, planner = build(cfg, probe)
+    try:
+        wm, agent, planner = build(cfg, probe)
+    except ValueError as e:      # e.g. --prior_logits names that are not control units of this task
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
     replay = Replay(cfg.replay_capacity)
     counters = {"env_steps": 0, "episodes": 0, "updates": 0, "updates_due": 0.0, "wall_s": 0.0,
                 "next_log": 0, "next_eval": cfg.eval_every}
@@ -719,7 +723,7 @@ def train(cfg, resume=False):
             bar.update(cfg.action_repeat)
 
             # ---- lines 3-17: train_ratio replayed steps per env frame ----
-            if counters["env_steps"] >= cfg.prefill and replay.num_episodes:
+            if counters["env_steps"] > cfg.prefill and replay.num_episodes:
                 counters["updates_due"] += cfg.action_repeat * cfg.train_ratio / (cfg.batch_size * cfg.batch_length)
                 while counters["updates_due"] >= 1:
                     history.append(update(cfg, wm, agent, replay, generators, device))

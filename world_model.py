@@ -171,6 +171,10 @@ def kl_losses(post_logits, prior_logits, free_nats=1.0):
     The KL is summed over the G groups of a step *before* the free-bits clip, then averaged.
     Both have the same value; they differ in where the gradient goes: dyn trains the prior to
     predict the posterior, rep trains the posterior (the representation) to be predictable.
+
+    NOTE (not in the paper): the paper's Eq. 8 prints rep as KL(p || sg(q)), with the arguments
+    swapped, and shows neither the free bits nor the 0.5 / 0.1 scales. It also says it uses the
+    DreamerV3 objectives unchanged, so we follow DreamerV3: rep = KL(q || sg(p)), clipped at 1 nat.
     """
     # BEGIN ASSIGNMENT kl_losses
     dyn = categorical_kl(post_logits.detach(), prior_logits)           # [B, T]
@@ -232,7 +236,7 @@ class RSSM(nn.Module):
         index = (logits - torch.log(-torch.log(u))).argmax(-1)
         onehot = F.one_hot(index, self.classes).to(logits.dtype)
         probs = logits.exp()
-        return onehot + probs - probs.detach()
+        return onehot + (probs - probs.detach())   # brackets: the value stays exactly one-hot
 
     def initial(self, batch):
         """The learned initial state for `batch` sequences: h_0 = tanh(w), z_0 = mode of p(z | h_0)."""
@@ -243,6 +247,8 @@ class RSSM(nn.Module):
 
     def _reset(self, state, prev_action, is_first):
         """Where is_first [B] is set, start from the initial state and a zero previous action."""
+        if not is_first.any():
+            return state, prev_action
         init = self.initial(is_first.shape[0])
         pick = lambda new, old: torch.where(is_first.view(-1, *[1] * (old.dim() - 1)), new, old)
         state = {k: pick(init[k], v) for k, v in state.items()}
@@ -263,7 +269,7 @@ class RSSM(nn.Module):
         post = {"deter": prior["deter"], "stoch": self._sample(logits, generator), "logits": logits}
         return post, prior
 
-    def observe(self, embed, action, is_first, state=None):
+    def observe(self, embed, action, is_first, state=None, generator=None):
         """Filter a [B, T] sequence. action[:, t] is a_{t-1}, the action that led to x_t.
 
         Returns (posterior, prior) dicts of [B, T, ...] tensors.
@@ -272,7 +278,7 @@ class RSSM(nn.Module):
         state = self.initial(B) if state is None else state
         posts, priors = [], []
         for t in range(T):
-            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t])
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], generator)
             posts.append(state)
             priors.append(prior)
         stack = lambda seq: {k: torch.stack([s[k] for s in seq], 1) for k in seq[0]}  # [B, T, ...]
@@ -322,6 +328,8 @@ class WorldModel(nn.Module):
             recon = ((self.decoder(feat) - symlog(obs)) ** 2).sum(-1)  # [B, T]
         rew = self.reward.loss(feat, reward)                            # [B, T]
         con = F.binary_cross_entropy_with_logits(self.cont(feat).squeeze(-1), cont, reduction="none")
+        # NOTE (not in the paper): Eq. 8 sums over t; we average over B and T (DreamerV3), so the
+        # learning rate does not depend on the batch shape.
         pred = (recon + rew + con).mean()
 
         dyn, rep = kl_losses(post["logits"], prior["logits"], self.cfg.free_nats)

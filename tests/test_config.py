@@ -220,14 +220,6 @@ def test_resume_uses_saved_config_then_flags(tmp_path, capsys):
 
 # ---- the script -----------------------------------------------------------------------------
 
-def test_main_writes_config(tmp_path, capsys):
-    logdir = tmp_path / "run"
-    train.main(["--logdir", str(logdir), "--steps", "100", "--prefill", "0"])
-    cfg = load_config(logdir / "config.json")
-    assert cfg.steps == 100 and cfg.logdir == str(logdir)
-    assert json.loads(capsys.readouterr().out) == dataclasses.asdict(cfg)
-
-
 def test_script_bad_flag_exits_2_and_creates_nothing(tmp_path):
     logdir = tmp_path / "run"
     p = subprocess.run([sys.executable, "train.py", "--steps", "-1", "--logdir", str(logdir)],

@@ -15,7 +15,6 @@ import math
 import pytest
 import torch
 
-import focus
 from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk,
                    lambda_return, select_best, straight_through_bernoulli, take)
 from train import Config

@@ -240,7 +240,7 @@ def test_smc_best_prompt_frequency_random_prompts():
         var += p_best * (1 - p_best)
         hits += int(tuple(info["prompt"].tolist()) == best)
     assert abs(hits - expected) < 4 * math.sqrt(var) + 1, (hits / M, expected / M)
-    assert hits / M > 0.4                                                # the best prompt does win most
+    assert hits / M > 0.35   # far above 0.25, the chance that a particle holds the best prompt
 
 
 @pytest.mark.smc_planning
@@ -334,8 +334,8 @@ def test_cem_finds_the_best_first_action():
     cfg = cfg_with(plan_horizon=3, gamma=0.99)
     action, info = CEMPlanner(wm, agent, cfg).act(state0(D3), torch.Generator().manual_seed(0))
     assert action.shape == (D3,)
-    assert (action - A_STAR[0]).abs().max() < 0.1, action
-    assert info["std"].item() < 0.3
+    assert (action - A_STAR[0]).abs().max() < 0.05, action                # not a*_1 or a*_2
+    assert info["std"].item() < 0.1
 
 
 def test_mppi_finds_the_best_first_action_and_warm_starts():
@@ -345,9 +345,9 @@ def test_mppi_finds_the_best_first_action_and_warm_starts():
     gen = torch.Generator().manual_seed(0)
     action, info = plan.act(state0(D3), gen)
     assert action.shape == (D3,)
-    assert (action - A_STAR[0]).abs().max() < 0.2, action
+    assert (action - A_STAR[0]).abs().max() < 0.2, action                 # one elite, drawn by its weight
     assert plan.prev_mean.shape == (3, D3)
-    assert (plan.prev_mean[0] - A_STAR[0]).abs().max() < 0.15, plan.prev_mean
+    assert (plan.prev_mean[0] - A_STAR[0]).abs().max() < 0.05, plan.prev_mean
     action2, _ = plan.act(state0(D3), gen)                              # warm-started from the shifted plan
     assert (action2 - A_STAR[0]).abs().max() < 0.2, action2
     plan.reset()

@@ -454,6 +454,28 @@ def test_is_first_mid_sequence_matches_fresh_sequence_with_deterministic_samples
     torch.testing.assert_close(post["deter"][:, :5], plain_post["deter"][:, :5], atol=0, rtol=0)
 
 
+def test_action_at_episode_start_is_ignored():
+    """action[:, t] is a_{t-1}; where is_first[:, t] there is no previous action: it is zeroed."""
+    rssm = small_rssm().eval()
+    embed, action, is_first = _observe_inputs()
+    is_first[:, 5] = True
+    other = action.clone()
+    other[:, 0] = torch.tensor([0.9, -0.7])
+    other[:, 5] = torch.tensor([-0.8, 0.6])
+    with torch.no_grad():
+        torch.manual_seed(3)
+        post, prior = rssm.observe(embed, action, is_first)
+        torch.manual_seed(3)
+        post2, prior2 = rssm.observe(embed, other, is_first)
+        torch.manual_seed(3)
+        post3, _ = rssm.observe(embed, torch.zeros_like(action), is_first)
+    for key in ("deter", "stoch", "logits"):
+        assert torch.equal(post[key], post2[key]), key
+        assert torch.equal(prior[key], prior2[key]), key
+    # ...while the other actions do matter
+    assert (post["deter"][:, 1] - post3["deter"][:, 1]).abs().max().item() > 1e-4
+
+
 def test_rssm_shapes():
     D, G, K, A, E = 16, 3, 5, 2, 8
     rssm = small_rssm(G, K)
@@ -552,6 +574,12 @@ def test_world_model_loss_structure_and_eq8_sum():
     assert math.isclose(m["wm_loss"], loss.item(), rel_tol=1e-6)
     assert math.isclose(m["wm_pred"], m["wm_recon"] + m["wm_reward_nll"] + m["wm_cont_nll"], rel_tol=1e-5)
     assert math.isclose(m["wm_dyn"], m["wm_rep"], rel_tol=1e-6) and m["wm_dyn"] >= cfg.free_nats
+
+    # the state encoder sees symlog(obs) (DESIGN.md section 4)
+    with torch.no_grad():
+        squashed = torch.tensor([[[symlog_literal(v) for v in step] for step in seq]
+                                 for seq in batch["obs"].tolist()])
+        torch.testing.assert_close(wm.embed(batch["obs"]), wm.encoder(squashed), atol=1e-6, rtol=1e-6)
 
     # the prediction terms, literally, from the posterior the loss returned
     with torch.no_grad():

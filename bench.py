@@ -1,0 +1,147 @@
+"""Benchmarks that print their figures (DESIGN.md section 11). Never run by the test suite.
+
+    python bench.py planning      # latency per planning call: smc, cem, mppi, policy; horizons 1..16 (Fig. 12)
+    python bench.py throughput    # ms per world-model / actor-critic update (tiny and paper sizes), env frames/s
+
+Each command prints a table and, as its LAST line, one JSON object with the headline figures.
+The models are untrained: the cost of a planning call or an update does not depend on the weights.
+"""
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+
+import torch
+
+import envs
+from focus import Focus
+from planner import make_planner
+from train import PRESETS, Config, Replay, update
+from world_model import WorldModel
+
+
+def build(cfg, obs_shape, action_dim, device="cpu"):
+    wm = WorldModel(obs_shape, action_dim, cfg).to(device)
+    agent = Focus(wm.rssm.feat_dim, action_dim, [[i] for i in range(action_dim)], cfg).to(device)
+    return wm, agent
+
+
+def median_ms(fn, calls, warmup=3):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t))
+    return statistics.median(times)
+
+
+# ----------------------------------------------------------------------------------------------
+# planning: the Fig. 12 analogue
+# ----------------------------------------------------------------------------------------------
+
+def bench_planning(args):
+    cfg = Config(device=args.device)
+    torch.manual_seed(0)
+    wm, agent = build(cfg, (67,), 21, args.device)           # humanoid: 67 state dims, 21 action dims
+    state = wm.rssm.initial(1)
+    gen = torch.Generator(device=args.device).manual_seed(0)
+
+    def latency(planner, **changes):
+        c = dataclasses.replace(cfg, planner=planner, **changes)
+        p = make_planner(c, wm, agent)
+        return median_ms(lambda: p.act(state, gen), args.calls)
+
+    horizons = [1, 2, 4, 8, 16]
+    print(f"median ms per planning call, tiny config, humanoid (21 action dims), {args.calls} calls, "
+          f"device {args.device}, torch threads {torch.get_num_threads()}")
+    print(f"{'horizon':>8} {'smc':>9} {'cem':>9} {'mppi':>9}")
+    for L in horizons:
+        row = (latency("smc", plan_horizon=L), latency("cem", plan_horizon=L), latency("mppi", mppi_horizon=L))
+        print(f"{L:>8} " + " ".join(f"{x:9.2f}" for x in row))
+    # at each planner's default horizon: SMC L = plan_horizon, CEM the same, MPPI TD-MPC2's 3
+    out = {"smc_ms": latency("smc"), "mppi_ms": latency("mppi"), "cem_ms": latency("cem"),
+           "policy_ms": latency("policy")}
+    out["mppi_over_smc"] = out["mppi_ms"] / out["smc_ms"]
+    print(f"defaults: smc N_p={cfg.n_p} L={cfg.plan_horizon}; cem {cfg.cem_iters}x{cfg.cem_samples} L={cfg.plan_horizon}; "
+          f"mppi {cfg.mppi_iters}(+2)x{cfg.mppi_samples} L={cfg.mppi_horizon}")
+    print(json.dumps({k: round(v, 3) for k, v in out.items()}))
+
+
+# ----------------------------------------------------------------------------------------------
+# throughput: updates and environment frames
+# ----------------------------------------------------------------------------------------------
+
+def fake_replay(obs_shape, action_dim, episodes=2, length=500):
+    replay = Replay(10 ** 6)
+    for _ in range(episodes):
+        obs = (torch.randint(0, 256, (length + 1, *obs_shape), dtype=torch.uint8) if len(obs_shape) == 3
+               else torch.randn(length + 1, *obs_shape))
+        replay.add_episode({"obs": obs, "action": torch.rand(length + 1, action_dim) * 2 - 1,
+                            "reward": torch.rand(length + 1), "is_first": torch.arange(length + 1) == 0,
+                            "cont": torch.ones(length + 1)})
+    return replay
+
+
+def bench_throughput(args):
+    out = {}
+    print(f"device {args.device}, torch threads {torch.get_num_threads()}")
+    print(f"{'size':>6} {'obs':>7} {'B x T':>7} {'starts':>7} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'updates/s':>10}")
+    for name in args.sizes:
+        cfg = Config(**{**PRESETS[name], "device": args.device})
+        obs_shape = (3, 64, 64) if cfg.obs == "pixels" else (67,)
+        torch.manual_seed(0)
+        wm, agent = build(cfg, obs_shape, 21, args.device)
+        replay = fake_replay(obs_shape, 21)
+        gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator(device=args.device).manual_seed(0)}
+        calls = args.updates if name == "tiny" else max(2, args.updates // 10)
+        ms = [update(cfg, wm, agent, replay, gens, torch.device(args.device)) for _ in range(calls + 1)][1:]
+        wm_ms = statistics.median(m["ms_wm_update"] for m in ms)
+        ac_ms = statistics.median(m["ms_ac_update"] for m in ms)
+        starts = cfg.imag_starts or cfg.batch_size * cfg.batch_length
+        print(f"{name:>6} {cfg.obs:>7} {cfg.batch_size:>3}x{cfg.batch_length:<3} {starts:>7} {cfg.n_c:>4} "
+              f"{wm_ms:8.1f} {ac_ms:8.1f} {1000 / (wm_ms + ac_ms):10.2f}")
+        out[f"{name}_ms_wm_update"], out[f"{name}_ms_ac_update"] = round(wm_ms, 2), round(ac_ms, 2)
+
+    # environment frames per second: random actions, and acting through the SMC planner (tiny)
+    env = envs.make_env("humanoid_walk")
+    env.reset()
+    t, frames, done = time.perf_counter(), 0, False
+    while not done:
+        _, _, done, _ = env.step(torch.rand(env.action_dim) * 2 - 1)
+        frames += env.action_repeat
+    out["humanoid_random_fps"] = round(frames / (time.perf_counter() - t), 1)
+    cfg = Config(device=args.device)
+    wm, agent = build(cfg, (67,), 21, args.device)
+    from train import Acting
+    acting = Acting(wm, make_planner(cfg, wm, agent), 21, torch.device(args.device))
+    gen = torch.Generator(device=args.device).manual_seed(0)
+    obs, t, frames = env.reset(), time.perf_counter(), 0
+    for _ in range(100):
+        obs, _, _, _ = env.step(acting(obs, gen)[0])
+        frames += env.action_repeat
+    out["humanoid_smc_acting_fps"] = round(frames / (time.perf_counter() - t), 1)
+    print(f"humanoid_walk env frames/s: random actions {out['humanoid_random_fps']}, "
+          f"acting with SMC (tiny, no updates) {out['humanoid_smc_acting_fps']}")
+    print(json.dumps(out))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("planning", help="planning latency per call (Fig. 12 analogue)")
+    p.add_argument("--calls", type=int, default=30)
+    p.add_argument("--device", default="cpu")
+    p = sub.add_parser("throughput", help="ms per update, env frames per second")
+    p.add_argument("--updates", type=int, default=20)
+    p.add_argument("--sizes", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
+    p.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    {"planning": bench_planning, "throughput": bench_throughput}[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""train.py end to end on a real DMC task: outputs, resume, interruption, --eval, ablations, bad input.
+
+The runs are tiny (small networks, 100-frame episodes, a few hundred frames) so that the file takes
+about a minute on two cores; they exercise exactly the code path of the real `--config tiny` run.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+import train
+
+REPO = Path(__file__).resolve().parents[1]
+
+# Small everything: the loop, not the learning, is under test here.
+SMALL = ["--task", "cartpole_balance", "--deter", "32", "--hidden", "32", "--stoch_groups", "4",
+         "--stoch_classes", "4", "--batch_size", "4", "--batch_length", "8", "--imag_starts", "16",
+         "--horizon", "4", "--n_p", "16", "--plan_horizon", "3", "--episode_frames", "100",
+         "--train_ratio", "16", "--log_every", "100", "--eval_every", "200", "--cnn_depth", "4",
+         "--cem_samples", "32", "--cem_elites", "8", "--cem_iters", "2", "--mppi_samples", "32",
+         "--mppi_policy_samples", "4", "--mppi_elites", "8", "--mppi_iters", "2"]
+
+
+def run(tmp_path, *extra, name="run"):
+    logdir = tmp_path / name
+    train.main(SMALL + ["--logdir", str(logdir), *extra])
+    return logdir
+
+
+def metrics(logdir):
+    return [json.loads(line) for line in (logdir / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """One complete run (400 frames, prefill 200) shared by the tests that only read its outputs."""
+    return run(tmp_path_factory.mktemp("finished"), "--steps", "400", "--prefill", "200")
+
+
+def test_run_writes_every_output(finished_run):
+    d = finished_run
+    cfg = train.load_config(d / "config.json")
+    assert cfg.steps == 400 and cfg.task == "cartpole_balance" and cfg.logdir == str(d)
+    rows = metrics(d)
+    assert rows[-1]["env_steps"] == 400
+    trained = [r for r in rows if "wm_loss" in r]
+    assert trained, "no update was logged"
+    for key in ("step", "env_steps", "wall_s", "fps", "wm_loss", "wm_recon", "actor_loss", "critic_loss",
+                "L_div", "L_cst", "prompt_density", "ms_wm_update", "ms_ac_update", "updates_per_s"):
+        assert key in trained[-1], key
+    assert any("eval_return_mean" in r and "eval_return_std" in r for r in rows)
+    assert (d / "checkpoint.pt").is_file() and not (d / "checkpoint.pt.tmp").exists()
+    for name in ("learning_curve", "losses", "preferences_top8", "preferences_all", "preferences_time"):
+        img = cv2.imread(str(d / "plots" / f"{name}.png"))
+        assert img is not None and img.shape[0] >= 50 and img.shape[1] >= 200, name
+        assert (img < 250).mean() > 0.01, f"{name}.png is blank"
+    assert cv2.imread(str(d / "plots" / "learning_curve.png")).shape[:2] == (400, 640)
+    video = cv2.VideoCapture(str(d / "videos" / "eval.mp4"))
+    n, (ok, frame) = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.read()
+    assert ok and n == 50 and frame.shape[0] == 256 and frame.shape[1] > 256   # frame + prompt panel
+
+
+def test_updates_follow_train_ratio(finished_run):
+    # 200 trained frames x train_ratio 16 / (B*T = 32) = 100 updates
+    assert metrics(finished_run)[-1]["step"] == 100
+
+
+def test_eval_of_a_saved_run(finished_run, capsys):
+    os.remove(finished_run / "videos" / "eval.mp4")
+    result = train.main(["--eval", str(finished_run)])
+    assert set(result) >= {"eval_return_mean", "eval_return_std", "eval_returns"}
+    assert json.loads((finished_run / "eval.json").read_text())["eval_return_mean"] == result["eval_return_mean"]
+    assert (finished_run / "videos" / "eval.mp4").is_file()
+    assert "eval return" in capsys.readouterr().out
+
+
+def test_resume_continues_with_the_replay_intact(tmp_path):
+    d = run(tmp_path, "--steps", "300", "--prefill", "200")
+    before = torch.load(d / "checkpoint.pt", weights_only=False)
+    assert before["counters"]["env_steps"] == 300 and len(before["replay"]["episodes"]) == 3
+    train.main(["--resume", str(d), "--steps", "500"])
+    after = torch.load(d / "checkpoint.pt", weights_only=False)
+    assert after["counters"]["env_steps"] == 500
+    assert after["counters"]["updates"] == before["counters"]["updates"] + 100   # 200 frames x 16 / 32
+    assert len(after["replay"]["episodes"]) == 5
+    for old, new in zip(before["replay"]["episodes"], after["replay"]["episodes"]):
+        assert all(torch.equal(old[k], new[k]) for k in old)              # the old episodes are kept as they were
+    steps = [r["env_steps"] for r in metrics(d)]
+    assert steps == sorted(steps) and steps[-1] == 500
+    assert train.load_config(d / "config.json").steps == 500
+
+
+def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
+    d = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "train.py", *SMALL, "--logdir", str(d), "--steps", "100000",
+                             "--prefill", "200", "--eval_every", "100000"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:     # wait until training has started: a logged update
+            if (d / "metrics.jsonl").is_file() and "wm_loss" in (d / "metrics.jsonl").read_text():
+                break
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "--resume" in err
+    cfg = train.load_config(d / "config.json")
+    import envs
+    env = envs.make_env(cfg.task, **train.env_options(cfg))
+    wm, agent, _ = train.build(cfg, env)
+    replay = train.Replay(cfg.replay_capacity)
+    counters = train.load_checkpoint(d / "checkpoint.pt", wm, agent, replay,
+                                     {"cpu": torch.Generator(), "model": torch.Generator()}, "cpu")
+    # the checkpoint holds whole episodes only, and the counters match them
+    assert replay.num_episodes == counters["episodes"] >= 2
+    assert counters["env_steps"] == counters["episodes"] * 100
+
+
+def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path, monkeypatch, capsys):
+    import world_model
+    real_loss, calls = world_model.WorldModel.loss, [0]
+
+    def loss_that_breaks(self, batch):
+        loss, post, m = real_loss(self, batch)
+        calls[0] += 1
+        if calls[0] > 60:
+            loss, m["wm_loss"] = loss * float("nan"), float("nan")
+        return loss, post, m
+    monkeypatch.setattr(world_model.WorldModel, "loss", loss_that_breaks)
+    logdir = tmp_path / "nan"
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(SMALL + ["--logdir", str(logdir), "--steps", "1000", "--prefill", "200",
+                            "--checkpoint_every_s", "0.001", "--eval_every", "100000"])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert "wm_loss became nan" in err and "last good checkpoint" in err
+    ckpt = torch.load(logdir / "checkpoint.pt", weights_only=False)
+    # 60 good updates at 0.5 per frame end inside the 2nd trained episode: the kept one is from before
+    assert ckpt["counters"]["env_steps"] == 300
+    assert all(torch.isfinite(v).all() for v in ckpt["wm"].values() if v.is_floating_point())
+
+
+@pytest.mark.parametrize("flags", [
+    ["--planner", "cem"], ["--planner", "mppi"], ["--planner", "policy"], ["--preference", "off"],
+    ["--div_scale", "0", "--cst_scale", "0"], ["--prompt", "gumbel_topk", "--topk_frac", "0.1"],
+    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--smc_resample", "true", "--smc_loglik", "true"],
+], ids=lambda f: " ".join(f))
+def test_each_ablation_flag_runs(tmp_path, flags):
+    d = run(tmp_path, "--steps", "200", "--prefill", "100", "--eval_every", "100000", *flags)
+    assert metrics(d)[-1]["env_steps"] == 200
+    assert any("wm_loss" in r for r in metrics(d))
+
+
+def test_joint_units_on_humanoid(tmp_path):
+    d = run(tmp_path, "--task", "humanoid_walk", "--units", "joint", "--steps", "200", "--prefill", "100",
+            "--eval_every", "100000", "--episode_frames", "50")
+    freq = [r["pref_freq"] for r in metrics(d) if "pref_freq" in r][-1]
+    assert len(freq) == 11        # humanoid's 21 actuators form 11 joints
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--bogus", "1"], "unrecognized arguments"),
+    (["--steps", "-5"], "--steps"),
+    (["--planner", "foo"], "--planner"),
+    (["--task", "humanoid_wlak"], "humanoid_walk"),
+    (["--prior_logits", "no_such_joint=1"], "no_such_joint"),
+    (["--resume", "/nonexistent/run"], "config.json"),
+])
+def test_bad_input_exits_2_before_creating_anything(tmp_path, flags, message):
+    logdir = tmp_path / "never"
+    proc = subprocess.run([sys.executable, "train.py", "--logdir", str(logdir), *flags],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert not logdir.exists()
