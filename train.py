@@ -55,7 +55,7 @@ class Config:
     logdir: str = field(default="", metadata={"help": "output directory; empty = runs/<task>/<YYYYmmdd-HHMMSS>"})
     steps: int = field(default=20_000, metadata={"help": "total budget in env frames (simulator control steps), prefill included"})
     prefill: int = field(default=2_500, metadata={"help": "env frames of random-action episodes collected before training"})
-    train_ratio: float = field(default=16.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
+    train_ratio: float = field(default=32.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
     eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
     log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})

@@ -254,19 +254,27 @@ class RSSM(nn.Module):
         state = {k: pick(init[k], v) for k, v in state.items()}
         return state, pick(torch.zeros_like(prev_action), prev_action)
 
+    def _deter_step(self, state, action):
+        """The sequence model alone: h_t = f(h_{t-1}, z_{t-1}, a_{t-1})."""
+        x = self.img_in(torch.cat([state["stoch"].flatten(-2), action], -1))
+        return self.core(x, state["deter"])
+
     def imagine_step(self, state, action, generator=None):
         """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...]."""
-        x = self.img_in(torch.cat([state["stoch"].flatten(-2), action], -1))
-        deter = self.core(x, state["deter"])
+        deter = self._deter_step(state, action)
         logits = self._dist(self.prior_net(deter))
         return {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
 
     def obs_step(self, state, prev_action, embed, is_first, generator=None):
-        """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior s_t). Shapes [B, ...]."""
+        """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior of s_t). Shapes [B, ...].
+
+        The prior is returned as {deter, logits} only: the loss needs its distribution, not a sample.
+        """
         state, prev_action = self._reset(state, prev_action, is_first)
-        prior = self.imagine_step(state, prev_action, generator)
-        logits = self._dist(self.post_net(torch.cat([prior["deter"], embed], -1)))
-        post = {"deter": prior["deter"], "stoch": self._sample(logits, generator), "logits": logits}
+        deter = self._deter_step(state, prev_action)
+        prior = {"deter": deter, "logits": self._dist(self.prior_net(deter))}
+        logits = self._dist(self.post_net(torch.cat([deter, embed], -1)))
+        post = {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
         return post, prior
 
     def observe(self, embed, action, is_first, state=None, generator=None):

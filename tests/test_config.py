@@ -37,7 +37,7 @@ def test_defaults_are_tiny_preset():
     assert re.fullmatch(r"runs/humanoid_walk/\d{8}-\d{6}", Path(cfg.logdir).as_posix())
     assert args.resume is None and args.eval is None
     # a few tiny values the brief fixes
-    assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 16.0, 128, 4, 64)
+    assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 32.0, 128, 4, 64)
     assert cfg.gamma == pytest.approx(1 - 1 / 333)
 
 

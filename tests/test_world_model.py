@@ -445,6 +445,7 @@ def test_is_first_mid_sequence_matches_fresh_sequence_with_deterministic_samples
         fresh_post, fresh_prior = rssm.observe(embed[:, 5:], action[:, 5:], is_first[:, :5].clone())
     for key in ("deter", "stoch", "logits"):
         torch.testing.assert_close(post[key][0, 5:], fresh_post[key][0], atol=1e-5, rtol=0)
+    for key in ("deter", "logits"):   # the prior of obs_step is a distribution, not a sample
         torch.testing.assert_close(prior[key][0, 5:], fresh_prior[key][0], atol=1e-5, rtol=0)
     assert (post["deter"][1, 5:] - fresh_post["deter"][1]).abs().max().item() > 1e-3
     # and before t=5 the reset changes nothing
@@ -471,6 +472,7 @@ def test_action_at_episode_start_is_ignored():
         post3, _ = rssm.observe(embed, torch.zeros_like(action), is_first)
     for key in ("deter", "stoch", "logits"):
         assert torch.equal(post[key], post2[key]), key
+    for key in ("deter", "logits"):
         assert torch.equal(prior[key], prior2[key]), key
     # ...while the other actions do matter
     assert (post["deter"][:, 1] - post3["deter"][:, 1]).abs().max().item() > 1e-4
@@ -492,8 +494,8 @@ def test_rssm_shapes():
     embed, action, is_first = _observe_inputs(B=3, T=6, embed_dim=E, action_dim=A)
     post, prior = rssm.observe(embed, action, is_first)
     for states in (post, prior):
-        assert states["deter"].shape == (3, 6, D)
-        assert states["stoch"].shape == states["logits"].shape == (3, 6, G, K)
+        assert states["deter"].shape == (3, 6, D) and states["logits"].shape == (3, 6, G, K)
+    assert post["stoch"].shape == (3, 6, G, K) and "stoch" not in prior   # the prior is not sampled
     assert rssm.feat(post).shape == (3, 6, D + G * K)
     # the posterior shares h_t with the prior (one GRU step per time step)
     assert torch.equal(post["deter"], prior["deter"])
