@@ -674,7 +674,7 @@ def train(cfg, resume=False):
     env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_kwargs)
     acting = Acting(wm, planner, env.action_dim, device)
     metrics_file = open(logdir / "metrics.jsonl", "a")
-    history, episode_returns = [], []
+    history, episode_returns, latest = [], [], None   # metrics since the last log line; the newest update
     safe = dict(counters)            # counters as of the last finished episode (what a checkpoint keeps)
     session_start, start_steps = time.time(), counters["env_steps"]
     start_wall = session_start - counters["wall_s"]     # wall_s counts over resumes
@@ -726,7 +726,8 @@ def train(cfg, resume=False):
             if counters["env_steps"] > cfg.prefill and replay.num_episodes:
                 counters["updates_due"] += cfg.action_repeat * cfg.train_ratio / (cfg.batch_size * cfg.batch_length)
                 while counters["updates_due"] >= 1:
-                    history.append(update(cfg, wm, agent, replay, generators, device))
+                    latest = update(cfg, wm, agent, replay, generators, device)
+                    history.append(latest)
                     counters["updates"] += 1
                     counters["updates_due"] -= 1
             if counters["env_steps"] >= counters["next_log"]:
@@ -737,8 +738,8 @@ def train(cfg, resume=False):
                 replay.add_episode(rec.episode())
                 counters["episodes"] += 1
                 episode_returns.append(rec.ret)
-                bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{history[-1]['wm_loss']:.2f}",
-                                "actor": f"{history[-1]['actor_loss']:.2f}"} if history else {}))
+                bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
+                                "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
                 obs = env.reset()
                 rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
                 acting.reset()
