@@ -2,6 +2,8 @@
 
     python bench.py planning      # latency per planning call: smc, cem, mppi, policy; horizons 1..16 (Fig. 12)
     python bench.py throughput    # ms per world-model / actor-critic update (tiny and paper sizes), env frames/s
+    python bench.py learn --tasks cartpole_balance --variants focus dreamer --seeds 0 1 2 --steps 50000
+                                  # runs train.py for every (task, variant, seed), then tabulates and plots
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
 The models are untrained: the cost of a planning call or an update does not depend on the weights.
@@ -129,6 +131,86 @@ def bench_throughput(args):
     print(json.dumps(out))
 
 
+# ----------------------------------------------------------------------------------------------
+# learn: train.py over tasks x variants x seeds, then a results table and curves
+# ----------------------------------------------------------------------------------------------
+
+# The variants of the paper's comparisons (Fig. 5a ablations; DreamerV3 run by the same code).
+VARIANTS = {
+    "focus": [],
+    "dreamer": ["--preference", "off"],               # no preference policy: DreamerV3's actor + SMC
+    "no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
+    "no_planning": ["--planner", "policy"],
+}
+
+
+def run_dir(args, task, variant, seed):
+    from pathlib import Path
+    return Path(args.runs) / f"{task}-{variant}-s{seed}"
+
+
+def bench_learn(args):
+    import subprocess
+    from pathlib import Path
+    from train import read_metrics
+    import plots
+    for task in args.tasks:
+        for variant in args.variants:
+            for seed in args.seeds:
+                d = run_dir(args, task, variant, seed)
+                rows = read_metrics(d / "metrics.jsonl")
+                done = any(r.get("env_steps", 0) >= args.steps and "eval_return_mean" in r for r in rows)
+                if done or args.collect_only:
+                    continue
+                # an interrupted run continues from its checkpoint; a new one starts
+                cmd = ([sys.executable, "train.py", "--resume", str(d), "--steps", str(args.steps)]
+                       if (d / "checkpoint.pt").is_file() else
+                       [sys.executable, "train.py", "--task", task, "--seed", str(seed), "--steps", str(args.steps),
+                        "--logdir", str(d), "--eval_every", str(args.eval_every), "--eval_episodes",
+                        str(args.eval_episodes), *VARIANTS[variant]])
+                print("$", " ".join(cmd), flush=True)
+                subprocess.run(cmd, check=True)
+
+    # ---- collect: final evaluation per run, mean +- std over seeds, one curve per variant ----
+    out = Path(args.results)
+    out.mkdir(parents=True, exist_ok=True)
+    table = ["| task | variant | env frames | eval return (mean +- std over seeds) | seeds | wall time per run | command |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    summary = {}
+    for task in args.tasks:
+        series, bands = {}, {}
+        for variant in args.variants:
+            finals, walls, curves = [], [], []
+            for seed in args.seeds:
+                rows = [r for r in read_metrics(run_dir(args, task, variant, seed) / "metrics.jsonl")
+                        if "eval_return_mean" in r]
+                if rows:
+                    finals.append(rows[-1]["eval_return_mean"])
+                    walls.append(rows[-1]["wall_s"])
+                    curves.append({r["env_steps"]: r["eval_return_mean"] for r in rows})
+            if not finals:
+                continue
+            mean = sum(finals) / len(finals)
+            std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
+            frames = max(max(c) for c in curves)
+            summary[f"{task}/{variant}"] = {"mean": round(mean, 1), "std": round(std, 1), "seeds": len(finals)}
+            cmd = f"python bench.py learn --tasks {task} --variants {variant} --steps {args.steps}"
+            table.append(f"| {task} | {variant} | {frames} | {mean:.1f} +- {std:.1f} | {len(finals)} | "
+                         f"{sum(walls) / len(walls) / 60:.1f} min | `{cmd}` |")
+            xs = sorted(set.intersection(*[set(c) for c in curves]))
+            ys = [[c[x] for c in curves] for x in xs]
+            m = [sum(y) / len(y) for y in ys]
+            s = [(sum((v - mu) ** 2 for v in y) / len(y)) ** 0.5 for y, mu in zip(ys, m)]
+            series[variant] = (xs, m)
+            bands[variant] = (xs, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)])
+        if series:
+            plots.line_plot(series, f"{task}: evaluation return (mean +- std over seeds)", "env frames",
+                            "return", out / f"{task}.png", bands=bands)
+    (out / "table.md").write_text("\n".join(table) + "\n")
+    print("\n".join(table))
+    print(json.dumps(summary))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -139,8 +221,18 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=20)
     p.add_argument("--sizes", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
     p.add_argument("--device", default="cpu")
+    p = sub.add_parser("learn", help="learning runs over tasks x variants x seeds, then a results table")
+    p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
+    p.add_argument("--variants", nargs="+", default=["focus", "dreamer"], choices=sorted(VARIANTS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=50_000)
+    p.add_argument("--eval_every", type=int, default=10_000)
+    p.add_argument("--eval_episodes", type=int, default=3)
+    p.add_argument("--runs", default="runs/learn", help="where the runs go (one folder each)")
+    p.add_argument("--results", default="results", help="where the table and curves go")
+    p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
     args = parser.parse_args(argv)
-    {"planning": bench_planning, "throughput": bench_throughput}[args.command](args)
+    {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn}[args.command](args)
 
 
 if __name__ == "__main__":

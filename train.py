@@ -661,7 +661,11 @@ def train(cfg, resume=False):
     counters = {"env_steps": 0, "episodes": 0, "updates": 0, "updates_due": 0.0, "wall_s": 0.0,
                 "next_log": 0, "next_eval": cfg.eval_every}
     if resume:
-        counters = load_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, generators, device)
+        try:
+            counters = load_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, generators, device)
+        except (FileNotFoundError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(2)
         # lines written after the checkpoint describe frames that will now be collected again
         rows = [r for r in read_metrics(logdir / "metrics.jsonl") if r["env_steps"] <= counters["env_steps"]]
         (logdir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))

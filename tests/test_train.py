@@ -97,21 +97,37 @@ def test_resume_continues_with_the_replay_intact(tmp_path):
     assert train.load_config(d / "config.json").steps == 500
 
 
+def test_corrupt_checkpoint_is_a_clear_error(finished_run, tmp_path, capsys):
+    import shutil
+    d = tmp_path / "corrupt"
+    shutil.copytree(finished_run, d)
+    (d / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    for argv in (["--resume", str(d)], ["--eval", str(d)]):
+        with pytest.raises(SystemExit) as exit_info:
+            train.main(argv)
+        assert exit_info.value.code == 2
+        assert "cannot be loaded" in capsys.readouterr().err
+
+
 def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
     d = tmp_path / "interrupted"
+    # output goes to a file, not a pipe: a full pipe would block the child on a busy machine
+    log = open(tmp_path / "stderr.txt", "w+")
     proc = subprocess.Popen([sys.executable, "train.py", *SMALL, "--logdir", str(d), "--steps", "100000",
                              "--prefill", "200", "--eval_every", "100000"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True)
     try:
-        deadline = time.time() + 120
+        deadline = time.time() + 300
         while time.time() < deadline:     # wait until training has started: a logged update
             if (d / "metrics.jsonl").is_file() and "wm_loss" in (d / "metrics.jsonl").read_text():
                 break
             time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        proc.wait(timeout=300)
     finally:
         proc.kill()
+    log.seek(0)
+    err = log.read()
     assert proc.returncode == 130, err
     assert "--resume" in err
     cfg = train.load_config(d / "config.json")
