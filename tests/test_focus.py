@@ -116,16 +116,6 @@ def monte_carlo_literal(reward, value, cont, gamma):
 # Shared set-up
 # ==============================================================================================
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny: one intra-op thread is much faster (and steadier) than several on
-    a shared 2-core machine. Restored afterwards so that other test modules are not affected."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def small_cfg(**kw):
     base = dict(deter=32, hidden=32, stoch_groups=4, stoch_classes=4, horizon=5, imag_starts=0,
                 n_c=4, batch_size=4, batch_length=8)
@@ -398,7 +388,6 @@ def test_select_best_picks_argmax_and_is_not_differentiated():
     assert not best.requires_grad and best.grad_fn is None
 
 
-@pytest.mark.select_best
 def test_take_gathers_candidate_per_trajectory():
     N_c, B, F = 3, 4, 2
     x = (100 * torch.arange(N_c)[:, None, None] + 10 * torch.arange(B)[None, :, None]

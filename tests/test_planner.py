@@ -42,15 +42,6 @@ def smc_log_weights_literal(rewards, values, gamma):
 # Set-up: fake (duck-typed) models for the toy problems
 # ==============================================================================================
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors: one intra-op thread is faster and steadier on a shared machine (restored after)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 class FakeRSSM:
     """The latent state is (last action [D], steps taken [1]) in `deter`; feat = deter."""
 

@@ -20,20 +20,6 @@ from world_model import (RSSM, LayerNormGRU, TwoHotHead, WorldModel, kl_losses, 
                          twohot)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run this file's tests on one intra-op thread, and restore the setting afterwards.
-
-    The models here are tiny (32-64 wide): a second thread only adds synchronisation, and when the
-    cores are busy (tests running in parallel) thread spin-waits made one update 100x slower (2 s
-    instead of 20 ms) in our measurements.
-    """
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def small_cfg(**overrides):
     """The tiny preset shrunk further, so that every test builds its model in milliseconds."""
     return dataclasses.replace(Config(), deter=32, hidden=32, stoch_groups=4, stoch_classes=4, **overrides)

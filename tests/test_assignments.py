@@ -1,0 +1,177 @@
+"""Tests for the course kit, make_assignment.py (DESIGN.md section 9).
+
+For every assignment: a student copy with it blanked must FAIL its own tests (`pytest -m NAME`, the
+command a student runs) with NotImplementedError, and the solution in this repository must PASS them.
+That is what makes an assignment gradable: its marked tests really reach the blanked code.
+
+This file carries none of the assignment markers, on purpose: `pytest -m NAME` must never select it,
+or the pytest runs below would start themselves again. make_assignment.py does not copy it either.
+The subprocesses run only the marked tests (`-m`), stop at the first failure (`-x`) and keep quiet
+(`-q`), so that the whole file stays well under a minute on two cores.
+"""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+import make_assignment
+from make_assignment import BEGIN, END, POINTERS, MarkerError, find_blocks, scan
+
+ROOT = make_assignment.ROOT
+NAMES = list(POINTERS)
+# Headless rendering, and one thread each: the test runs here are tiny and a second thread only spins.
+ENV = dict(os.environ, MUJOCO_GL="egl", OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+
+
+def python(args, cwd=ROOT):
+    """Run `python args...` in cwd; return (exit code, stdout + stderr)."""
+    done = subprocess.run([sys.executable, *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=300)
+    return done.returncode, done.stdout + done.stderr
+
+
+def pytest_marked(expr, cwd):
+    """The student's check: only the tests marked `expr`, quiet, stop at the first failure."""
+    return python(["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-m", expr], cwd)
+
+
+def make_copy(names, out):
+    """A student copy with `names` blanked, through the command line an instructor uses."""
+    code, text = python(["make_assignment.py", *names, "--out", str(out)])
+    assert code == 0, text
+    return text
+
+
+@pytest.fixture(scope="module")
+def all_blanked(tmp_path_factory):
+    """One student copy with every assignment blanked at once (the hardest case for imports)."""
+    out = tmp_path_factory.mktemp("all") / "copy"
+    make_copy(NAMES, out)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The assignments are gradable: red when blanked, green when solved
+# ----------------------------------------------------------------------------------------------
+
+def test_solution_passes_every_assignment_check():
+    # all names in one run, to pay pytest's start-up (torch, dm_control imports) only once
+    code, text = pytest_marked(" or ".join(NAMES), ROOT)
+    assert code == 0, text   # 0: all selected tests passed (5 would mean none was selected)
+    assert " passed" in text, text
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_blanked_assignment_fails_its_tests(name, tmp_path):
+    out = tmp_path / "copy"
+    report = make_copy([name], out)
+    assert f"cd {out} && python -m pytest -m {name}" in report   # the script says how to check
+    code, text = pytest_marked(name, out)
+    assert code == 1, text   # 1: tests ran and failed (not 5: no test selected, not 2-4: a crash)
+    assert f"NotImplementedError: {name}: see {POINTERS[name]} of the paper" in text, text
+
+
+# ----------------------------------------------------------------------------------------------
+# What a student copy contains
+# ----------------------------------------------------------------------------------------------
+
+def test_blanked_copy_holds_the_raise_line_and_not_the_body(all_blanked):
+    solution = open(os.path.join(ROOT, "focus.py"), encoding="utf-8").read()
+    student = (all_blanked / "focus.py").read_text(encoding="utf-8")
+    body = "    selected_vs_not = u[:, None] * (1 - u[None])"   # a line of the diversity_loss solution
+    assert body in solution and body not in student
+    raise_line = '    raise NotImplementedError("diversity_loss: see Eq. 3, Section 3.3 of the paper")\n'
+    assert (f"    {BEGIN} diversity_loss\n" + raise_line + f"    {END} diversity_loss\n") in student
+    # every block of every file: exactly one raise line between the kept markers, at the body's indentation
+    for rel, (lines, blocks, _) in scan(ROOT).items():
+        copied = (all_blanked / rel).read_text(encoding="utf-8").splitlines(keepends=True)
+        copied_blocks = find_blocks(rel, copied)
+        assert [b[0] for b in copied_blocks] == [b[0] for b in blocks], rel
+        for (name, b, e), (_, cb, ce) in zip(blocks, copied_blocks):
+            assert ce == cb + 2, (rel, name)
+            first = next(l for l in lines[b + 1:e] if l.strip())
+            indent = first[:len(first) - len(first.lstrip())]
+            assert copied[cb + 1] == f'{indent}raise NotImplementedError("{name}: see {POINTERS[name]} of the paper")\n'
+        restored = list(copied)   # paste each solution back between its markers: the source comes back
+        for (_, b, e), (_, cb, ce) in reversed(list(zip(blocks, copied_blocks))):
+            restored[cb + 1:ce] = lines[b + 1:e]
+        assert restored == lines, rel
+
+
+def test_copy_holds_every_project_file_and_no_instructor_file(all_blanked):
+    copied = sorted(os.path.relpath(os.path.join(d, n), all_blanked).replace(os.sep, "/")
+                    for d, _, names in os.walk(all_blanked) for n in names)
+    assert copied == sorted(make_assignment.project_files(ROOT))
+    for rel in ("envs.py", "train.py", "pytest.ini", "requirements.txt", "tests/conftest.py", "tests/test_focus.py"):
+        assert rel in copied
+    assert "make_assignment.py" not in copied and "tests/test_assignments.py" not in copied
+    unmarked = [rel for rel in copied if rel not in scan(ROOT)]   # files without markers: byte for byte
+    for rel in unmarked:
+        with open(os.path.join(ROOT, rel), "rb") as a, open(all_blanked / rel, "rb") as b:
+            assert a.read() == b.read(), rel
+
+
+def test_blanked_copy_still_imports_and_collects_every_test(all_blanked):
+    code, text = python(["-c", "import world_model, focus, planner, train"], all_blanked)
+    assert code == 0, text
+    # collecting imports every test module: none may fail before a blanked function is called
+    code, text = python(["-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"], all_blanked)
+    assert code == 0, text
+    summary = text.strip().splitlines()[-1]   # "222 tests collected in 2.3s", or "..., 1 error in ..."
+    assert " collected" in summary and "error" not in summary, text
+
+
+# ----------------------------------------------------------------------------------------------
+# The command line
+# ----------------------------------------------------------------------------------------------
+
+def test_list_shows_every_name_pointer_and_check():
+    code, text = python(["make_assignment.py", "--list"])
+    assert code == 0, text
+    for name in NAMES:
+        assert name in text and POINTERS[name] in text and f"python -m pytest -m {name}" in text
+    assert "planner.py: SMCPlanner.act" in text and "world_model.py: symlog, symexp, twohot" in text
+
+
+def test_unknown_name_exits_2_and_lists_the_valid_ones(tmp_path):
+    code, text = python(["make_assignment.py", "diversity_loss", "no_such_thing", "--out", str(tmp_path / "x")])
+    assert code == 2, text
+    assert "no_such_thing" in text and all(name in text for name in NAMES), text
+    assert not (tmp_path / "x").exists()
+
+
+def test_non_empty_out_exits_2(tmp_path):
+    (tmp_path / "keep.txt").write_text("mine")
+    code, text = python(["make_assignment.py", "lambda_return", "--out", str(tmp_path)])
+    assert code == 2, text
+    assert os.listdir(tmp_path) == ["keep.txt"]   # nothing written
+
+
+def test_markers_are_registered_in_pytest_ini():
+    ini = open(os.path.join(ROOT, "pytest.ini"), encoding="utf-8").read()
+    for name in NAMES:
+        assert f"\n    {name}:" in ini, name
+
+
+# ----------------------------------------------------------------------------------------------
+# Broken markers fail loudly
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("lines, message", [
+    ([f"{BEGIN} a\n", "x = 1\n"], "has no END"),
+    (["x = 1\n", f"{END} a\n"], "without a BEGIN"),
+    ([f"{BEGIN} a\n", f"{BEGIN} b\n", "x = 1\n", f"{END} b\n", f"{END} a\n"], "inside the block a"),
+    ([f"{BEGIN} a\n", "x = 1\n", f"{END} b\n"], "closes the block a"),
+    ([f"{BEGIN} a\n", "\n", f"{END} a\n"], "no body"),
+    ([f"{BEGIN}\n", "x = 1\n", f"{END}\n"], "expected"),
+])
+def test_broken_markers_raise(lines, message):
+    with pytest.raises(MarkerError, match=message):
+        find_blocks("f.py", lines)
+
+
+def test_marker_without_table_entry_is_an_error(tmp_path):
+    (tmp_path / "new.py").write_text(f"def f():\n    {BEGIN} brand_new\n    return 1\n    {END} brand_new\n")
+    with pytest.raises(MarkerError, match="brand_new"):
+        scan(str(tmp_path))
