@@ -471,9 +471,6 @@ class EpisodeRecorder:
             self.rows[k].append(v)
         self.ret += reward
 
-    def __len__(self):
-        return len(self.rows["obs"]) - 1
-
     def episode(self):
         r = self.rows
         return {"obs": torch.stack(r["obs"]), "action": torch.stack(r["action"]).float(),
@@ -509,7 +506,7 @@ def evaluate(env, acting, episodes, generator, record=False, video_size=64):
 # =============================================================================================
 
 class NonFiniteLoss(RuntimeError):
-    pass
+    """A loss or metric became NaN/inf: the run stops, keeping the last checkpoint as it is."""
 
 
 def save_checkpoint(path, wm, agent, replay, counters, generators):
@@ -528,21 +525,25 @@ def save_checkpoint(path, wm, agent, replay, counters, generators):
     tmp.replace(path)   # atomic on POSIX: a crash leaves either the old or the new file, never half
 
 
-def load_checkpoint(path, wm, agent, replay, generators, device):
+def load_checkpoint(path, wm, agent, replay, generators):
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}: the run stopped before its first checkpoint")
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
-        wm.load_state_dict(ckpt["wm"]), wm.opt.load_state_dict(ckpt["wm_opt"])
-        agent.load_state_dict(ckpt["agent"]), agent.actor_opt.load_state_dict(ckpt["actor_opt"])
+        # onto the CPU first: the replay stays there, and load_state_dict copies the weights (and the
+        # optimisers their state) onto the device of the parameters
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        wm.load_state_dict(ckpt["wm"])
+        wm.opt.load_state_dict(ckpt["wm_opt"])
+        agent.load_state_dict(ckpt["agent"])
+        agent.actor_opt.load_state_dict(ckpt["actor_opt"])
         agent.critic_opt.load_state_dict(ckpt["critic_opt"])
         replay.load_state_dict(ckpt["replay"])
-        torch.set_rng_state(ckpt["torch_rng"].cpu())
+        torch.set_rng_state(ckpt["torch_rng"])
         for k, g in generators.items():
-            g.set_state(ckpt["generators"][k].cpu())
+            g.set_state(ckpt["generators"][k])
         if "cuda_rng" in ckpt and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["cuda_rng"]])
+            torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
         return ckpt["counters"]
     except Exception as e:   # truncated file, wrong sizes, another project's file ...
         raise RuntimeError(f"checkpoint {path} cannot be loaded ({type(e).__name__}: {e})") from None
@@ -651,7 +652,7 @@ def train(cfg, resume=False):
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1)}  # latents, prompts, actions
     env_kwargs = env_options(cfg)
-    probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)
+    probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)   # sizes and unit names for build()
     try:
         wm, agent, planner = build(cfg, probe)
     except ValueError as e:      # e.g. --prior_logits names that are not control units of this task
@@ -662,7 +663,7 @@ def train(cfg, resume=False):
                 "next_log": 0, "next_eval": cfg.eval_every}
     if resume:
         try:
-            counters = load_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, generators, device)
+            counters = load_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, generators)
         except (FileNotFoundError, RuntimeError) as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2)
@@ -748,7 +749,7 @@ def train(cfg, resume=False):
                 rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
                 acting.reset()
                 if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
-                    result = run_eval(cfg, wm, agent, generators, env_kwargs)
+                    result = run_eval(cfg, wm, agent, generators["model"])
                     while counters["next_eval"] <= counters["env_steps"]:
                         counters["next_eval"] += cfg.eval_every
                     bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
@@ -760,7 +761,7 @@ def train(cfg, resume=False):
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
         safe = dict(counters)
-        final = run_eval(cfg, wm, agent, generators, env_kwargs, record=True)
+        final = run_eval(cfg, wm, agent, generators["model"], record=True)
         trace = final.pop("trace")
         log(final)
         checkpoint()
@@ -784,13 +785,13 @@ def train(cfg, resume=False):
         raise SystemExit(1)
 
 
-def run_eval(cfg, wm, agent, generators, env_kwargs, record=False):
+def run_eval(cfg, wm, agent, generator, record=False):
     """Evaluation episodes with the planner, on their own env (same seed every time: comparable)."""
     import envs
     from planner import make_planner
-    env = envs.make_env(cfg.task, seed=cfg.seed + 10_000, **env_kwargs)
+    env = envs.make_env(cfg.task, seed=cfg.seed + 10_000, **env_options(cfg))
     acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
-    returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generators["model"], record=record)
+    returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
     mean = sum(returns) / len(returns)
     std = (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5
     out = {"eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns}
@@ -799,25 +800,30 @@ def run_eval(cfg, wm, agent, generators, env_kwargs, record=False):
     return out
 
 
+def eval_saved_run(cfg, run_dir):
+    """`python train.py --eval DIR`: evaluate DIR's checkpoint, redraw its plots, write eval.json."""
+    import envs
+    env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
+    wm, agent, _ = build(cfg, env)
+    try:
+        load_checkpoint(Path(run_dir) / "checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
+                        {"cpu": torch.Generator(), "model": torch.Generator(device=cfg.device)})
+    except (FileNotFoundError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+    generator = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)
+    result = run_eval(cfg, wm, agent, generator, record=True)
+    make_plots(run_dir, env.unit_names, result.pop("trace"))
+    (Path(run_dir) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"eval return {result['eval_return_mean']:.1f} +- {result['eval_return_std']:.1f} "
+          f"over {len(result['eval_returns'])} episodes; plots and video in {run_dir}")
+    return result
+
+
 def main(argv=None):
     cfg, args = parse_args(argv)
     if args.eval:
-        import envs
-        env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
-        wm, agent, _ = build(cfg, env)
-        try:
-            load_checkpoint(Path(args.eval) / "checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
-                            {"cpu": torch.Generator(), "model": torch.Generator(device=cfg.device)}, cfg.device)
-        except (FileNotFoundError, RuntimeError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(2)
-        gens = {"model": torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)}
-        result = run_eval(cfg, wm, agent, gens, env_options(cfg), record=True)
-        make_plots(args.eval, env.unit_names, result.pop("trace"))
-        (Path(args.eval) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
-        print(f"eval return {result['eval_return_mean']:.1f} +- {result['eval_return_std']:.1f} "
-              f"over {len(result['eval_returns'])} episodes; plots and video in {args.eval}")
-        return result
+        return eval_saved_run(cfg, args.eval)
     if args.resume and not (Path(args.resume) / "checkpoint.pt").is_file():
         print(f"error: no checkpoint.pt in {args.resume}: nothing to resume", file=sys.stderr)
         raise SystemExit(2)

@@ -136,7 +136,7 @@ def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
     wm, agent, _ = train.build(cfg, env)
     replay = train.Replay(cfg.replay_capacity)
     counters = train.load_checkpoint(d / "checkpoint.pt", wm, agent, replay,
-                                     {"cpu": torch.Generator(), "model": torch.Generator()}, "cpu")
+                                     {"cpu": torch.Generator(), "model": torch.Generator()})
     # the checkpoint holds whole episodes only, and the counters match them
     assert replay.num_episodes == counters["episodes"] >= 2
     assert counters["env_steps"] == counters["episodes"] * 100
