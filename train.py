@@ -62,7 +62,6 @@ class Config:
     checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})
     episode_frames: int = field(default=0, metadata={"help": "truncate episodes after this many env frames (0 = the task's limit, 1000 in DMC)"})
     replay_capacity: int = field(default=1_000_000, metadata={"help": "replay size in stored steps; oldest whole episodes are evicted (FIFO)"})
-    compile: bool = field(default=False, metadata={"help": "torch.compile the update functions (optional speed-up)"})
     # ---- world model (DreamerV3, Appendix A) ----
     batch_size: int = field(default=16, metadata={"help": "B: replay windows per world-model update"})
     batch_length: int = field(default=32, metadata={"help": "T: time steps per replay window"})

@@ -63,8 +63,8 @@ def test_flag_overrides_preset_in_any_order():
 @pytest.mark.parametrize("text,value", [("true", True), ("True", True), ("1", True), ("yes", True), ("YES", True),
                                         ("false", False), ("FALSE", False), ("0", False), ("no", False)])
 def test_bool_flags(text, value):
-    cfg, _ = parse_args(["--compile", text, "--smc_resample", text])
-    assert cfg.compile is value and cfg.smc_resample is value
+    cfg, _ = parse_args(["--smc_loglik", text, "--smc_resample", text])
+    assert cfg.smc_loglik is value and cfg.smc_resample is value
 
 
 def test_bad_bool_exits_2(capsys):
@@ -182,7 +182,7 @@ def test_preference_off_forces_one_candidate(capsys):
 # ---- config.json ----------------------------------------------------------------------------
 
 def test_config_json_round_trip(tmp_path):
-    cfg, _ = parse_args(["--config", "paper", "--prior_logits", "a=1", "--compile", "yes"])
+    cfg, _ = parse_args(["--config", "paper", "--prior_logits", "a=1", "--smc_loglik", "yes"])
     path = tmp_path / "config.json"
     save_config(cfg, path)
     text = path.read_text()
