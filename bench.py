@@ -194,8 +194,10 @@ def bench_learn(args):
             std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
             frames = max(max(c) for c in curves)
             summary[f"{task}/{variant}"] = {"mean": round(mean, 1), "std": round(std, 1), "seeds": len(finals)}
-            cmd = f"python bench.py learn --tasks {task} --variants {variant} --steps {args.steps}"
-            table.append(f"| {task} | {variant} | {frames} | {mean:.1f} +- {std:.1f} | {len(finals)} | "
+            seeds = " ".join(str(s) for s in args.seeds)
+            cmd = f"python bench.py learn --tasks {task} --variants {variant} --seeds {seeds} --steps {args.steps}"
+            spread = f"{mean:.1f} +- {std:.1f}" if len(finals) > 1 else f"{mean:.1f} (one seed: no spread)"
+            table.append(f"| {task} | {variant} | {frames} | {spread} | {len(finals)} | "
                          f"{sum(walls) / len(walls) / 60:.1f} min | `{cmd}` |")
             xs = sorted(set.intersection(*[set(c) for c in curves]))
             ys = [[c[x] for c in curves] for x in xs]
