@@ -21,7 +21,7 @@ import math
 import torch
 import torch.nn as nn
 
-from world_model import TwoHotHead, mlp, symlog, twohot
+from world_model import TwoHotHead, gumbel_noise, mlp, symlog, twohot
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,8 +108,7 @@ def gumbel_topk(logits, k, generator=None):
     NOTE (not in the paper): the paper does not say how gradients pass; we use the same
     straight-through trick as the Bernoulli prompt, with the softmax probabilities.
     """
-    u = torch.rand(logits.shape, generator=generator, device=logits.device).clamp_(1e-20, 1.0)
-    index = (logits - torch.log(-torch.log(u))).topk(k, -1).indices   # [..., k]
+    index = (logits + gumbel_noise(logits, generator)).topk(k, -1).indices   # [..., k]
     hard = torch.zeros_like(logits).scatter_(-1, index, 1.0)
     probs = logits.softmax(-1)
     return hard + (probs - probs.detach())

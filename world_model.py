@@ -80,6 +80,12 @@ def mlp(inp, hidden, layers, out=None):
     return nn.Sequential(*mods)
 
 
+def gumbel_noise(like, generator=None):
+    """-log(-log(U)), U ~ Uniform(0, 1), shaped like `like`: argmax(logits + noise) ~ Categorical(logits)."""
+    u = torch.rand(like.shape, generator=generator, device=like.device).clamp_(1e-20, 1.0)
+    return -torch.log(-torch.log(u))
+
+
 class TwoHotHead(nn.Module):
     """A scalar predicted as a categorical over 255 bins evenly spaced in symlog space on [-20, 20].
 
@@ -232,8 +238,7 @@ class RSSM(nn.Module):
     def _sample(self, logits, generator=None):
         """Straight-through one-hot sample: value one-hot, gradient of the probabilities."""
         # Gumbel-max draws exactly from Categorical(logits) and accepts a torch.Generator.
-        u = torch.rand(logits.shape, generator=generator, device=logits.device).clamp_(1e-20, 1.0)
-        index = (logits - torch.log(-torch.log(u))).argmax(-1)
+        index = (logits + gumbel_noise(logits, generator)).argmax(-1)
         onehot = F.one_hot(index, self.classes).to(logits.dtype)
         probs = logits.exp()
         return onehot + (probs - probs.detach())   # brackets: the value stays exactly one-hot
