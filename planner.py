@@ -197,6 +197,8 @@ class MPPIPlanner:
             mean = (score[None, :, None] * elites).sum(1)                          # [L, D]
             std = ((score[None, :, None] * (elites - mean[:, None]) ** 2).sum(1)).sqrt().clamp(0.05, 2.0)
         self.prev_mean = mean
+        # NOTE (not in the paper): TD-MPC2 adds std[0] * noise to this action while training; we return the
+        # drawn elite's first action as it is, for collection and evaluation alike.
         pick = torch.multinomial(score, 1, generator=generator).squeeze(0)        # one elite, by its weight
         return elites[0, pick], {"std": std[0].mean()}
 

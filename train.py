@@ -226,8 +226,10 @@ def validate(cfg: Config) -> None:
     need(c.imag_starts <= c.batch_size * c.batch_length,
          f"--imag_starts ({c.imag_starts}) must be <= batch_size*batch_length ({c.batch_size * c.batch_length}), or 0 = all")
     need(c.cem_elites <= c.cem_samples, f"--cem_elites ({c.cem_elites}) must be <= --cem_samples ({c.cem_samples})")
-    need(c.mppi_elites <= c.mppi_samples + c.mppi_policy_samples,
-         f"--mppi_elites ({c.mppi_elites}) must be <= mppi_samples + mppi_policy_samples")
+    # MPPI's mppi_samples include the mppi_policy_samples seeded by the policy (TD-MPC2: 512 of which 24)
+    need(c.mppi_policy_samples < c.mppi_samples,
+         f"--mppi_policy_samples ({c.mppi_policy_samples}) must be < --mppi_samples ({c.mppi_samples}), which include them")
+    need(c.mppi_elites <= c.mppi_samples, f"--mppi_elites ({c.mppi_elites}) must be <= --mppi_samples ({c.mppi_samples})")
     try:
         parse_prior_logits(c.prior_logits)
     except ValueError as e:

@@ -132,6 +132,8 @@ def test_unknown_flag_exits_2(capsys):
     (["--prior_logits", "right_hip_y"], "--prior_logits"),
     (["--prior_logits", "right_hip_y=two"], "--prior_logits"),
     (["--prior_logits", "a=1,,b=2"], "--prior_logits"),
+    (["--mppi_policy_samples", "512"], "--mppi_policy_samples"),
+    (["--mppi_elites", "513"], "--mppi_elites"),
 ])
 def test_bad_value_exits_2_naming_the_field(argv, needle, capsys):
     err = parse_exit(argv, capsys)
