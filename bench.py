@@ -190,8 +190,7 @@ def bench_learn(args):
                     curves.append({r["env_steps"]: r["eval_return_mean"] for r in rows})
             if not finals:
                 continue
-            mean = sum(finals) / len(finals)
-            std = (sum((f - mean) ** 2 for f in finals) / len(finals)) ** 0.5
+            mean, std = statistics.fmean(finals), statistics.pstdev(finals)
             frames = max(max(c) for c in curves)
             summary[f"{task}/{variant}"] = {"mean": round(mean, 1), "std": round(std, 1), "seeds": len(finals)}
             seeds = " ".join(str(s) for s in args.seeds)
@@ -201,8 +200,8 @@ def bench_learn(args):
                          f"{sum(walls) / len(walls) / 60:.1f} min | `{cmd}` |")
             xs = sorted(set.intersection(*[set(c) for c in curves]))
             ys = [[c[x] for c in curves] for x in xs]
-            m = [sum(y) / len(y) for y in ys]
-            s = [(sum((v - mu) ** 2 for v in y) / len(y)) ** 0.5 for y, mu in zip(ys, m)]
+            m = [statistics.fmean(y) for y in ys]
+            s = [statistics.pstdev(y) for y in ys]
             series[variant] = (xs, m)
             bands[variant] = (xs, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)])
         if series:

@@ -27,6 +27,7 @@ import difflib
 import json
 import math
 import re
+import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -793,9 +794,8 @@ def run_eval(cfg, wm, agent, generator, record=False):
     env = envs.make_env(cfg.task, seed=cfg.seed + 10_000, **env_options(cfg))
     acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
     returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
-    mean = sum(returns) / len(returns)
-    std = (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5
-    out = {"eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns}
+    out = {"eval_return_mean": statistics.fmean(returns), "eval_return_std": statistics.pstdev(returns),
+           "eval_returns": returns}
     if record:
         out["trace"] = trace
     return out
