@@ -342,13 +342,13 @@ KEYS = ("obs", "action", "reward", "is_first", "cont")
 
 
 class Replay:
-    """Whole episodes as CPU tensors; FIFO over episodes; uniform over all length-T windows."""
+    """Whole episodes as CPU tensors; FIFO over episodes; uniform over all length-T windows of their stream."""
 
     def __init__(self, capacity: int):
         self.capacity = int(capacity)
         self.episodes: list[dict] = []
         self.steps = 0  # total stored rows over all episodes
-        self._cum = {}  # T -> cumulative window counts, cached until the next add/evict
+        self._ends = None  # cumulative episode lengths (where each episode ends in the stream), cached
 
     def __len__(self) -> int:
         return self.steps
@@ -389,34 +389,41 @@ class Replay:
         # (an episode longer than the capacity would otherwise vanish on arrival).
         while self.steps > self.capacity and len(self.episodes) > 1:
             self.steps -= self.episodes.pop(0)["obs"].shape[0]
-        self._cum = {}
-
-    def _window_cumsum(self, T: int) -> torch.Tensor:
-        # Episode of n rows holds max(n - T + 1, 0) windows of length T.  # (num_episodes,)
-        if T not in self._cum:
-            lengths = torch.tensor([e["obs"].shape[0] for e in self.episodes], dtype=torch.long)
-            self._cum[T] = (lengths - T + 1).clamp(min=0).cumsum(0)
-        return self._cum[T]
+        self._ends = None
 
     def sample(self, B: int, T: int, generator: torch.Generator | None = None) -> dict:
         """B windows of T consecutive rows -> dict of [B, T, ...] tensors.
 
-        Every valid window (in any episode) is equally likely: we draw a global window index
-        uniformly and find its episode by binary search over cumulative window counts, so an
-        episode is chosen with probability proportional to its number of windows, len - T + 1.
+        The stored episodes, oldest first, form one stream of `self.steps` rows, and every window of
+        T consecutive rows of that stream is equally likely: a start row is drawn uniformly from
+        [0, steps - T]. A window may run past the end of an episode into the next one; the next
+        episode's first row carries is_first = True, so the RSSM restarts from its learned initial
+        state there, exactly as when acting. This is how DreamerV3's replay samples too, and it is what
+        makes short episodes (MyoSuite's pen twirl drops the pen after ~20 steps) and their terminal
+        steps (cont = 0) trainable at all: a window confined to one episode never sees an episode
+        shorter than T.
         """
         if T < 1 or B < 1:
             raise ValueError(f"sample needs B >= 1 and T >= 1, got B={B}, T={T}")
-        cum = self._window_cumsum(T)
-        total = int(cum[-1]) if len(cum) else 0
-        if total == 0:
-            longest = max((e["obs"].shape[0] for e in self.episodes), default=0)
-            raise ValueError(f"no stored episode has {T} steps to sample a window from "
-                             f"({self.num_episodes} episodes, longest {longest} steps)")
-        idx = torch.randint(total, (B,), generator=generator)            # (B,) global window ids
-        ep_ids = torch.searchsorted(cum, idx, right=True)                 # (B,) episode of each window
-        starts = idx - torch.cat([cum.new_zeros(1), cum])[ep_ids]         # (B,) offset inside the episode
-        out = {k: torch.stack([self.episodes[e][k][s:s + T] for e, s in zip(ep_ids.tolist(), starts.tolist())])
+        if self.steps < T:
+            raise ValueError(f"the buffer holds {self.steps} steps ({self.num_episodes} episodes), "
+                             f"too few for one window of {T} steps")
+        if self._ends is None:
+            self._ends = torch.tensor([e["obs"].shape[0] for e in self.episodes], dtype=torch.long).cumsum(0)
+        ends = self._ends                                                 # (num_episodes,)
+        starts = torch.randint(self.steps - T + 1, (B,), generator=generator)  # (B,) stream row of each window
+        windows = []
+        for pos in starts.tolist():
+            pieces, left = [], T
+            e = int(torch.searchsorted(ends, pos, right=True))            # episode holding stream row pos
+            t = pos - (int(ends[e - 1]) if e > 0 else 0)                  # its row inside that episode
+            while left > 0:                                               # walk on into later episodes
+                n = min(self.episodes[e]["obs"].shape[0] - t, left)
+                pieces.append((e, t, n))
+                left, e, t = left - n, e + 1, 0
+            windows.append(pieces)
+        out = {k: torch.stack([torch.cat([self.episodes[e][k][t:t + n] for e, t, n in pieces])
+                               for pieces in windows])
                for k in KEYS}                                             # each (B, T, ...)
         # A window usually starts mid-episode, but the model has no memory of what came before:
         # marking its first step is_first makes the RSSM start from its learned initial state,
@@ -429,7 +436,7 @@ class Replay:
 
     def load_state_dict(self, d: dict) -> None:
         # Start empty, then re-add every episode: add_episode re-checks each one.
-        self.capacity, self.episodes, self.steps, self._cum = int(d["capacity"]), [], 0, {}
+        self.capacity, self.episodes, self.steps, self._ends = int(d["capacity"]), [], 0, None
         for ep in d["episodes"]:
             self.add_episode(ep)
 

@@ -55,54 +55,72 @@ def test_sample_shapes_and_dtypes_pixels():
     buf.add_episode(episode(1, 30, pixels=True))
     s = buf.sample(5, 7)
     assert s["obs"].shape == (5, 7, 3, 8, 8) and s["obs"].dtype == torch.uint8  # stays uint8
-    # windows are still contiguous slices of one episode
-    for b in range(5):
-        assert (s["obs"][b, :, 0] == s["obs"][b, 0, 0, 0, 0]).all()
-        t = s["obs"][b, :, 1, 0, 0].long()
-        assert torch.equal(t, t[0] + torch.arange(7))
 
 
-def test_windows_are_contiguous_slices_of_one_episode():
+def stream(lengths):
+    """The rows of episodes 0, 1, ... of these lengths, one after another: (ep_id, t) per stream row."""
+    return [(i, t) for i, n in enumerate(lengths) for t in range(n)]
+
+
+def test_windows_are_contiguous_slices_of_the_episode_stream():
+    lengths = (12, 40, 5, 25)
     buf = Replay(10_000)
-    for i, n in enumerate((12, 40, 25)):
+    for i, n in enumerate(lengths):
         buf.add_episode(episode(i, n))
+    rows = stream(lengths)
     g = torch.Generator().manual_seed(0)
     T = 12
-    s = buf.sample(200, T, generator=g)
-    for b in range(200):
-        ep_id, start = window_origin(s, b)
-        assert (s["obs"][b, :, 0] == ep_id).all()                       # one episode
-        assert torch.equal(s["obs"][b, :, 1], start + torch.arange(T).float())  # consecutive steps
-        ref = episode(ep_id, (12, 40, 25)[ep_id])                       # all keys from the same rows
-        for k in ("action", "reward", "cont"):
-            assert torch.equal(s[k][b], ref[k][start:start + T])
-        assert start + T <= (12, 40, 25)[ep_id]                         # window inside the episode
+    s = buf.sample(300, T, generator=g)
+    crossed = 0
+    for b in range(300):
+        pos = rows.index(window_origin(s, b))                  # stream row the window starts at
+        assert pos + T <= len(rows)                             # the window fits in the stream
+        expect = rows[pos:pos + T]
+        got = [(int(e), int(t)) for e, t in s["obs"][b].tolist()]
+        assert got == expect                                    # consecutive rows, in storage order
+        for k in ("action", "reward", "cont"):                  # all keys from the same rows
+            ref = torch.stack([episode(e, lengths[e])[k][t] for e, t in expect])
+            assert torch.equal(s[k][b], ref)
+        # is_first: the window's first row, and the first row of every episode it runs into
+        assert s["is_first"][b].tolist() == [j == 0 or t == 0 for j, (_, t) in enumerate(expect)]
+        crossed += len({e for e, _ in expect}) > 1
+    assert crossed > 50  # windows that run into the next episode are drawn, not avoided
+
+
+def test_short_episodes_and_their_terminals_are_sampled():
+    """An episode shorter than T (a dropped pen after a few steps) still reaches the model."""
+    buf = Replay(10_000)
+    buf.add_episode(episode(0, 30))
+    buf.add_episode(episode(1, 4))      # shorter than T, ends with cont = 0
+    buf.add_episode(episode(2, 30))
+    s = buf.sample(400, 16, generator=torch.Generator().manual_seed(3))
+    seen = s["obs"][..., 0] == 1                                  # (B, T) rows of the short episode
+    assert seen.any(dim=1).sum() > 50
+    assert (s["cont"][seen & (s["obs"][..., 1] == 3)] == 0).all()  # its terminal row, cont = 0
 
 
 def test_uniform_over_windows():
-    """Episodes of 40 and 100 rows, T = 10: 31 and 91 windows. Each window must be equally likely,
-    so episode 0 is drawn 31/122 = 25.4% of the time (not 50%, and not 40/140 = 28.6%)."""
+    """Episodes of 40, 100 and 5 rows form a stream of 145 rows; T = 10 gives 136 windows, each
+    equally likely, so a window starts in episode 0 with probability 40/136 (not 1/3)."""
     buf = Replay(10_000)
-    buf.add_episode(episode(0, 40))
-    buf.add_episode(episode(1, 100))
-    buf.add_episode(episode(2, 5))  # shorter than T: must never be drawn
+    for i, n in enumerate((40, 100, 5)):
+        buf.add_episode(episode(i, n))
+    rows = stream((40, 100, 5))
     g = torch.Generator().manual_seed(1)
     N, T = 20_000, 10
-    counts = torch.zeros(2, 91)
+    counts = torch.zeros(len(rows) - T + 1)
+    index = {row: i for i, row in enumerate(rows)}
     for _ in range(N // 500):
         s = buf.sample(500, T, generator=g)
-        ep, start = s["obs"][:, 0, 0].long(), s["obs"][:, 0, 1].long()
-        assert (ep != 2).all()
-        counts.index_put_((ep, start), torch.ones(500), accumulate=True)
-    share = counts[0].sum() / N
-    assert abs(share - 31 / 122) < 0.015, share  # std of the estimate is 0.003
-    assert counts[0, 31:].sum() == 0             # no window of episode 0 starts past t = 30
-    # Pearson chi-square over the 122 windows against the uniform expectation (df = 121:
-    # mean 121, std 15.6); a sampler that favours one episode or one start scores in the thousands.
-    observed = torch.cat([counts[0, :31], counts[1]])
-    expected = N / 122
-    chi2 = ((observed - expected) ** 2 / expected).sum()
-    assert chi2 < 200, chi2
+        starts = torch.tensor([index[window_origin(s, b)] for b in range(500)])
+        counts.index_put_((starts,), torch.ones(500), accumulate=True)
+    share = counts[:40].sum() / N
+    assert abs(share - 40 / 136) < 0.015, share  # std of the estimate is 0.003
+    # Pearson chi-square over the 136 windows against the uniform expectation (df = 135:
+    # mean 135, std 16.4); a sampler that favours one episode or one start scores in the thousands.
+    expected = N / 136
+    chi2 = ((counts - expected) ** 2 / expected).sum()
+    assert chi2 < 220, chi2
 
 
 def test_is_first_set_at_window_start_only():
@@ -213,10 +231,10 @@ def test_bad_episodes_are_rejected():
 
 def test_sampling_too_short_or_empty_is_a_clear_error():
     buf = Replay(1000)
-    with pytest.raises(ValueError, match="no stored episode"):
+    with pytest.raises(ValueError, match="holds 0 steps"):
         buf.sample(2, 4)
     buf.add_episode(episode(0, 8))
     buf.add_episode(episode(1, 9))
-    with pytest.raises(ValueError, match="longest 9"):
-        buf.sample(2, 10)
-    assert buf.sample(2, 9)["obs"].shape == (2, 9, 2)  # exactly long enough is fine
+    with pytest.raises(ValueError, match="holds 17 steps"):
+        buf.sample(2, 18)
+    assert buf.sample(2, 17)["obs"].shape == (2, 17, 2)  # exactly long enough is fine
