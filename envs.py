@@ -14,6 +14,11 @@ Borrowed from DreamerV3's DMC wrapper: action repeat with summed rewards, camera
 domain, actions in [-1, 1] rescaled to the action spec, and `discount` from dm_env passed on so that
 the continue head can tell a true terminal (0.0) from a time limit (1.0).
 
+MyoSuite (optional, the paper's Fig. 3): the three hard hand tasks `myo_key_turn_hard`,
+`myo_pen_twirl_hard` and `myo_pose_hard` (39 muscles each) sit behind the same API in `MyoEnv` at the
+end of this file. myosuite is imported only when one of them is made
+(`pip install -r requirements-myosuite.txt`).
+
 Usage:
     env = make_env("humanoid_walk")                      # state observations, action repeat 2
     obs = env.reset()                                    # float32 tensor (67,)
@@ -21,9 +26,11 @@ Usage:
 """
 
 import difflib
+import importlib.util
 import math
 import os
 import re
+import warnings
 
 # Headless rendering. Must be set before dm_control (and with it MuJoCo's GL backend) is imported.
 # `setdefault` leaves a user's choice (e.g. MUJOCO_GL=osmesa) alone.
@@ -46,14 +53,30 @@ from dm_control.rl.control import PhysicsError  # noqa: E402
 _TASKS = {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
 assert len(_TASKS) == len(suite.ALL_TASKS), "two (domain, task) pairs share one name"
 
+# MyoSuite's hard hand tasks of the paper (Fig. 3, Appendix B: 39 action dimensions each), by our
+# name -> gymnasium id. "Hard" = the Random variants: the goal (key angle, pen orientation, hand pose)
+# is drawn anew every episode.
+MYO_TASKS = {
+    "myo_key_turn_hard": "myoHandKeyTurnRandom-v0",
+    "myo_pen_twirl_hard": "myoHandPenTwirlRandom-v0",
+    "myo_pose_hard": "myoHandPoseRandom-v0",
+}
+MYO_INSTALL = "pip install -r requirements-myosuite.txt"
+
 # Camera used for pixel observations and render(). Camera 0 of most domains is a tracking camera that
 # shows the whole body; the quadruped's camera 0 is far away, so DreamerV3 uses camera 2 there.
 _CAMERA = {"quadruped": 2}
 
 
 def list_tasks():
-    """All DMC suite task names as 'domain_task' strings, sorted (e.g. 'humanoid_walk')."""
-    return sorted(_TASKS)
+    """All task names, sorted: every DMC suite task as 'domain_task' (e.g. 'humanoid_walk') and the
+    MyoSuite tasks of MYO_TASKS (listed whether or not myosuite is installed)."""
+    return sorted([*_TASKS, *MYO_TASKS])
+
+
+def myosuite_available():
+    """True when myosuite can be imported (checked without importing it)."""
+    return importlib.util.find_spec("myosuite") is not None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -103,7 +126,8 @@ def group_control_units(action_names, drives_joint=None):
 def make_env(task, obs="state", action_repeat=2, size=64, seed=0, units="action", max_frames=0):
     """Create a DMC task as an `Env`.
 
-    task:          'domain_task', e.g. 'humanoid_walk', 'ball_in_cup_catch', 'dog_trot' (see list_tasks()).
+    task:          'domain_task', e.g. 'humanoid_walk', 'ball_in_cup_catch', 'dog_trot', or a MyoSuite
+                   task, e.g. 'myo_key_turn_hard' (see list_tasks(); MyoSuite needs myosuite installed).
     obs:           'state' (float32 vector, the suite's observation dict flattened) or
                    'pixels' (uint8 [3, size, size] image).
     action_repeat: simulator control steps per env.step; rewards are summed over them.
@@ -112,10 +136,11 @@ def make_env(task, obs="state", action_repeat=2, size=64, seed=0, units="action"
     units:         'action' (one control unit per action dimension, the paper's default) or
                    'joint' (actuators of one joint form one unit; see group_control_units).
     max_frames:    if > 0, end (truncate) every episode after this many simulator control steps,
-                   e.g. for short test runs; 0 keeps the task's own limit (1000 for DMC).
+                   e.g. for short test runs; 0 keeps the task's own limit (1000 for DMC; 200, 50 and
+                   100 for MyoSuite's key turn, pen twirl and pose).
     """
-    if not isinstance(task, str) or task not in _TASKS:
-        close = difflib.get_close_matches(str(task), list(_TASKS), n=5)
+    if not isinstance(task, str) or (task not in _TASKS and task not in MYO_TASKS):
+        close = difflib.get_close_matches(str(task), list_tasks(), n=5)
         hint = f" Did you mean one of {close}?" if close else ""
         raise ValueError(f"unknown task {task!r}.{hint} Call envs.list_tasks() for all valid names.")
     if obs not in ("state", "pixels"):
@@ -130,6 +155,8 @@ def make_env(task, obs="state", action_repeat=2, size=64, seed=0, units="action"
         raise ValueError(f"units must be 'action' or 'joint', got {units!r}")
     if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 0:
         raise ValueError(f"max_frames must be an int >= 0, got {max_frames!r}")
+    if task in MYO_TASKS:
+        return MyoEnv(task, obs, action_repeat, size, seed, units, max_frames)
     return Env(task, obs, action_repeat, size, seed, units, max_frames)
 
 
@@ -235,8 +262,7 @@ class Env:
     def render(self, size=None):
         """RGB image of the current state from the observation camera: uint8 tensor [size, size, 3]."""
         size = self.size if size is None else size
-        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-            raise ValueError(f"size must be an int >= 1, got {size!r}")
+        _check_size(size)
         # MuJoCo renders into an offscreen buffer of fixed size (640x480 unless the model says otherwise).
         # NOTE (not in the paper): larger images are rendered at the largest square that fits and
         # upscaled with OpenCV, so that render(512) for videos works on every domain.
@@ -273,21 +299,7 @@ class Env:
 
     def _to_control(self, action):
         """Validate an agent action in [-1, 1] and turn it into the simulator's control array."""
-        try:
-            if isinstance(action, torch.Tensor):
-                a = action.detach().to(device="cpu", dtype=torch.float64)
-            else:
-                a = torch.as_tensor(action, dtype=torch.float64)
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"action must be a tensor or sequence of numbers of shape "
-                             f"({self.action_dim},), got {type(action).__name__}: {err}") from None
-        if tuple(a.shape) != (self.action_dim,):
-            raise ValueError(f"action must have shape ({self.action_dim},) for {self.task}, "
-                             f"got shape {tuple(a.shape)}")
-        if not bool(torch.isfinite(a).all()):
-            bad = torch.nonzero(~torch.isfinite(a)).flatten().tolist()
-            raise ValueError(f"action has non-finite values (NaN or inf) at indices {bad}")
-        a = a.clamp(-1.0, 1.0)
+        a = _check_action(action, self.action_dim, self.task)  # float64 tensor (A,), clamped to [-1, 1]
         # NOTE (not in the paper): as DreamerV3 does, [-1, 1] is mapped linearly onto the spec's
         # [low, high]. For almost every task that is [-1, 1] itself (the identity); the quadruped's
         # lift/extend actuators ([-1, 1.1] and [-0.8, 0.8]) are the exception, and a tanh policy could
@@ -296,3 +308,157 @@ class Env:
         if self._rescale:
             a = self._low + (a + 1.0) * 0.5 * (self._high - self._low)  # (A,)
         return a.numpy()
+
+
+def _check_action(action, action_dim, task):
+    """An agent action (tensor or sequence) -> float64 CPU tensor [action_dim] clamped to [-1, 1],
+    or a ValueError that says what is wrong with it."""
+    try:
+        if isinstance(action, torch.Tensor):
+            a = action.detach().to(device="cpu", dtype=torch.float64)
+        else:
+            a = torch.as_tensor(action, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"action must be a tensor or sequence of numbers of shape "
+                         f"({action_dim},), got {type(action).__name__}: {err}") from None
+    if tuple(a.shape) != (action_dim,):
+        raise ValueError(f"action must have shape ({action_dim},) for {task}, got shape {tuple(a.shape)}")
+    if not bool(torch.isfinite(a).all()):
+        bad = torch.nonzero(~torch.isfinite(a)).flatten().tolist()
+        raise ValueError(f"action has non-finite values (NaN or inf) at indices {bad}")
+    return a.clamp(-1.0, 1.0)
+
+
+def _check_size(size):
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"size must be an int >= 1, got {size!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# MyoSuite (optional): the paper's hard hand tasks behind the same API
+# ---------------------------------------------------------------------------------------------
+
+# All three hand models carry this camera; it shows the whole hand from the side (and the key or pen).
+_MYO_CAMERA = "hand_side_inter"
+
+
+def _import_myosuite_gym():
+    """myosuite's gymnasium module, imported on first use, or an ImportError that says how to get it."""
+    if not myosuite_available():
+        raise ImportError(f"the MyoSuite tasks ({', '.join(MYO_TASKS)}) need the myosuite package, "
+                          f"which is not installed: {MYO_INSTALL}")
+    from myosuite.utils import gym  # registers the myo* ids with gymnasium
+    return gym
+
+
+class MyoEnv:
+    """One MyoSuite task with the API of `Env` (same reset/step/render/close and attributes).
+
+    A "frame" here is one step of the MyoSuite env, which itself runs `frame_skip` MuJoCo steps
+    (10 for key turn and pose, 5 for pen twirl), as TD-MPC2 and the MyoSuite papers count them;
+    `action_repeat` repeats on top of that. Actions: 39 muscle excitations, the agent's [-1, 1]
+    handed over as is (MyoSuite maps [-1, 1] onto muscle activations in [0, 1] itself).
+    info also holds 'success': 1.0 when the task reports the goal as solved at that step, else 0.0.
+
+    NOTE (not in the paper): the paper used an older MyoSuite; myosuite 3.0's rewards and observations
+    may differ from those, so returns here are not comparable with Fig. 3's numbers.
+    """
+
+    def __init__(self, task, obs, action_repeat, size, seed, units, max_frames=0):
+        # Use make_env(), which validates the arguments; this constructor trusts them.
+        gym = _import_myosuite_gym()
+        self.task, self.domain = task, "myo"
+        self.obs_kind, self.action_repeat, self.size, self.seed = obs, action_repeat, size, seed
+        with warnings.catch_warnings():
+            # myosuite 3.0 warns about its own model builder on every make; nothing we can act on.
+            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+            self.gym_env = gym.make(MYO_TASKS[task])  # the wrapped gymnasium env (TimeLimit inside)
+        self.model, self.data = self.gym_env.unwrapped.model, self.gym_env.unwrapped.data  # MjModel, MjData
+
+        self.action_dim = int(self.gym_env.action_space.shape[0])  # 39
+        if obs == "state":
+            self.obs_shape = (int(math.prod(self.gym_env.observation_space.shape)),)  # 93, 83, 108
+        else:
+            self.obs_shape = (3, size, size)
+        # The actuators are muscles (e.g. 'FDP2': flexor digitorum profundus of the index finger).
+        self.action_names = [self.model.actuator(i).name for i in range(self.action_dim)]
+        # Control units: one per muscle for both `units` settings. Muscles pull on tendons, not on one
+        # joint each, so the joint grouping of group_control_units has nothing to group here.
+        self.control_units = [[i] for i in range(self.action_dim)]
+        self.unit_names = list(self.action_names)
+
+        self._renderers = {}  # side -> mujoco.Renderer, made on first use (each holds a GL context)
+        self._obs, self._done = None, True
+        self._seeded = False  # the first reset seeds the task's random stream, later ones continue it
+        self.max_frames, self._frames = max_frames, 0
+
+    def reset(self):
+        """Start a new episode and return its first observation (seeded like Env: episode k of a
+        seed is the same on every run)."""
+        if self._seeded:
+            observation, _ = self.gym_env.reset()
+        else:
+            observation, _ = self.gym_env.reset(seed=self.seed)
+            self._seeded = True
+        self._obs = self._observe(observation)
+        self._done, self._frames = False, 0
+        return self._obs
+
+    def step(self, action):
+        """Apply `action` (shape [39], values in [-1, 1]) for action_repeat MyoSuite steps."""
+        if self._done:
+            raise RuntimeError("the episode is over (or never started): call reset() before step()")
+        ctrl = _check_action(action, self.action_dim, self.task).to(torch.float32).numpy()  # array (39,)
+        reward, discount, success, observation = 0.0, 1.0, 0.0, None
+        for _ in range(self.action_repeat):
+            observation, r, terminated, truncated, info = self.gym_env.step(ctrl)
+            reward += float(r)
+            success = float(bool(info.get("solved", False)))
+            self._frames += 1
+            if terminated:  # the task's own end (pen dropped, simulation unstable): a true terminal
+                discount, self._done = 0.0, True
+                break
+            if truncated or (self.max_frames and self._frames >= self.max_frames):  # a time limit
+                self._done = True
+                break
+        obs = self._observe(observation)
+        if self.obs_kind == "state" and not bool(torch.isfinite(obs).all()):
+            # The simulation diverged without the task noticing: end the episode as Env does on a
+            # dm_control PhysicsError (a truncation; the last good observation is handed out again).
+            self._done = True
+            return self._obs, reward, True, {"discount": 1.0, "physics_error": True, "success": success}
+        self._obs = obs
+        return obs, reward, self._done, {"discount": discount, "physics_error": False, "success": success}
+
+    def render(self, size=None):
+        """RGB image of the current state from the side camera: uint8 tensor [size, size, 3]."""
+        size = self.size if size is None else size
+        _check_size(size)
+        import mujoco  # installed with dm_control; only the renderer is needed here
+        vis = self.model.vis.global_
+        side = min(size, int(vis.offwidth), int(vis.offheight))  # offscreen buffer limit, as in Env
+        if side not in self._renderers:
+            self._renderers[side] = mujoco.Renderer(self.model, side, side)
+        renderer = self._renderers[side]
+        renderer.update_scene(self.data, camera=_MYO_CAMERA)
+        image = renderer.render()  # array (side, side, 3), a fresh copy
+        if side != size:
+            image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+        return torch.as_tensor(image, dtype=torch.uint8)  # (size, size, 3)
+
+    def close(self):
+        """Free the renderers and the simulator."""
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers = {}
+        self.gym_env.close()
+
+    def __repr__(self):
+        return (f"MyoEnv(task={self.task!r}, obs={self.obs_kind!r}, action_repeat={self.action_repeat}, "
+                f"obs_shape={self.obs_shape}, action_dim={self.action_dim})")
+
+    def _observe(self, observation):
+        """MyoSuite's flat observation array -> tensor (state), or a rendered image (pixels)."""
+        if self.obs_kind == "pixels":
+            return self.render(self.size).permute(2, 0, 1).contiguous()  # (3, H, W)
+        return torch.tensor(observation.tolist(), dtype=torch.float32).reshape(-1)  # (obs_dim,), a copy

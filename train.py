@@ -242,7 +242,9 @@ def validate(cfg: Config) -> None:
     if c.task not in tasks:
         close = difflib.get_close_matches(c.task, tasks, n=3)
         hint = f" did you mean {' or '.join(close)}?" if close else ""
-        errors.append(f"--task {c.task!r} is not a DMC task.{hint} valid tasks: {', '.join(sorted(tasks))}")
+        errors.append(f"--task {c.task!r} is not a DMC or MyoSuite task.{hint} valid tasks: {', '.join(sorted(tasks))}")
+    elif c.task in envs.MYO_TASKS and not envs.myosuite_available():
+        errors.append(f"--task {c.task} is a MyoSuite task, and myosuite is not installed: {envs.MYO_INSTALL}")
 
     if errors:
         raise ValueError("invalid config:\n  " + "\n  ".join(errors))
@@ -288,6 +290,12 @@ def parse_args(argv=None) -> tuple[Config, argparse.Namespace]:
     else:
         base = dataclasses.asdict(Config(**PRESETS[args.config or "tiny"]))
     cfg = Config(**{**base, **explicit})
+    # A short budget (e.g. `--steps 2000` for a smoke run) would be nothing but the preset's 2,500
+    # random prefill frames: unless --prefill is given, prefill is capped at half the budget.
+    if run_dir is None and "prefill" not in explicit and cfg.prefill > cfg.steps // 2:
+        print(f"note: --steps {cfg.steps} is short: prefill capped at {cfg.steps // 2} frames "
+              f"(half the budget; pass --prefill to choose)", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, prefill=cfg.steps // 2)
 
     try:
         validate(cfg)
@@ -492,8 +500,10 @@ def evaluate(env, acting, episodes, generator, record=False, video_size=64):
 
     With record=True, the first episode also keeps the preference probabilities and the chosen
     prompt at every step (for Fig. 7, 8, 15 analogues) and the rendered frames (for the video).
+    trace["success"] holds, for tasks whose info reports success (MyoSuite), 1.0 or 0.0 per episode:
+    whether the task called its goal solved at the episode's last step.
     """
-    returns, trace = [], {"probs": [], "prompt": [], "frames": []}
+    returns, trace = [], {"probs": [], "prompt": [], "frames": [], "success": []}
     for i in range(episodes):
         obs, done, ret = env.reset(), False, 0.0
         acting.reset()
@@ -504,9 +514,11 @@ def evaluate(env, acting, episodes, generator, record=False, video_size=64):
                     trace["probs"].append(info["probs"].cpu())
                     trace["prompt"].append(info["prompt"].cpu())
                 trace["frames"].append(env.render(video_size))
-            obs, reward, done, _ = env.step(action)
+            obs, reward, done, env_info = env.step(action)
             ret += reward
         returns.append(ret)
+        if "success" in env_info:  # MyoSuite: did the task report its goal solved at the last step?
+            trace["success"].append(env_info["success"])
     return returns, trace
 
 
@@ -803,6 +815,9 @@ def run_eval(cfg, wm, agent, generator, record=False):
     returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
     out = {"eval_return_mean": statistics.fmean(returns), "eval_return_std": statistics.pstdev(returns),
            "eval_returns": returns}
+    successes = trace.pop("success")
+    if successes:  # tasks that report success (MyoSuite): the share of episodes that ended solved
+        out["eval_success_rate"] = statistics.fmean(successes)
     if record:
         out["trace"] = trace
     return out

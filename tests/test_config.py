@@ -229,3 +229,21 @@ def test_script_bad_flag_exits_2_and_creates_nothing(tmp_path):
     assert p.returncode == 2
     assert "--steps" in p.stderr
     assert not logdir.exists()
+
+
+def test_short_budget_caps_the_preset_prefill(capsys):
+    cfg, _ = parse_args(["--steps", "2000"])            # tiny prefill is 2,500 > the whole budget
+    assert cfg.prefill == 1000 and "prefill capped at 1000" in capsys.readouterr().err
+    cfg, _ = parse_args(["--steps", "2000", "--prefill", "1500"])  # an explicit choice is kept
+    assert cfg.prefill == 1500
+    with pytest.raises(SystemExit):
+        parse_args(["--steps", "2000", "--prefill", "2500"])  # and still checked
+    assert parse_args(["--steps", "50000"])[0].prefill == 2500  # long budgets keep the preset's
+
+
+def test_myo_task_without_myosuite_is_a_config_error(monkeypatch, capsys):
+    import envs
+    monkeypatch.setattr(envs, "myosuite_available", lambda: False)
+    with pytest.raises(SystemExit) as err:
+        parse_args(["--task", "myo_pose_hard"])
+    assert err.value.code == 2 and "pip install -r requirements-myosuite.txt" in capsys.readouterr().err

@@ -1,5 +1,10 @@
 """Tests for envs.py on real DeepMind Control tasks (cheap ones where the task does not matter)."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import dm_env
 import pytest
 import torch
@@ -23,7 +28,8 @@ def random_actions(n, action_dim, seed=0):
 def test_list_tasks():
     tasks = envs.list_tasks()
     assert tasks == sorted(tasks)
-    assert len(tasks) == len(set(tasks)) == len(suite.ALL_TASKS)
+    assert len(tasks) == len(set(tasks)) == len(suite.ALL_TASKS) + len(envs.MYO_TASKS)
+    assert set(envs.MYO_TASKS) == {"myo_key_turn_hard", "myo_pen_twirl_hard", "myo_pose_hard"}
     for name in ["humanoid_walk", "ball_in_cup_catch", "dog_trot", "point_mass_easy",
                  "cartpole_swingup_sparse", "humanoid_CMU_run", "quadruped_walk"]:
         assert name in tasks
@@ -301,3 +307,123 @@ def test_group_control_units_rule():
     # Tendon actuators (drives_joint False) never group.
     units, _ = envs.group_control_units(["t1", "t2"], drives_joint=[False, False])
     assert units == [[0], [1]]
+
+
+# ---------------------------------------------------------------------------------------------
+# MyoSuite (optional backend; .ci/run installs it, so in CI these tests run)
+# ---------------------------------------------------------------------------------------------
+
+needs_myosuite = pytest.mark.skipif(not envs.myosuite_available(),
+                                    reason=f"myosuite is not installed ({envs.MYO_INSTALL})")
+MYO_SHAPES = {"myo_key_turn_hard": 93, "myo_pen_twirl_hard": 83, "myo_pose_hard": 108}
+
+
+def test_ci_installs_myosuite():
+    """CI must run the MyoSuite tests, not skip them: .ci/run installs requirements-myosuite.txt."""
+    if os.environ.get("CI"):
+        assert envs.myosuite_available(), "CI without myosuite: the MyoSuite tests would be skipped"
+
+
+def test_importing_envs_does_not_import_myosuite():
+    code = "import sys, envs; envs.list_tasks(); print('myosuite' in sys.modules, 'gymnasium' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_missing_myosuite_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(envs, "myosuite_available", lambda: False)
+    with pytest.raises(ImportError, match="pip install -r requirements-myosuite.txt"):
+        envs.make_env("myo_pose_hard")
+    # bad arguments are still reported first, as ValueErrors, without touching myosuite
+    with pytest.raises(ValueError, match="obs"):
+        envs.make_env("myo_pose_hard", obs="rgb")
+
+
+@needs_myosuite
+@pytest.mark.parametrize("task", sorted(MYO_SHAPES))
+def test_myo_tasks_make_reset_step(task):
+    env = envs.make_env(task, action_repeat=1)
+    assert (env.action_dim, env.obs_shape) == (39, (MYO_SHAPES[task],))
+    # muscle names from the MuJoCo model (with an "_r" suffix in the pose model), one control unit each
+    assert len(env.action_names) == len(set(env.action_names)) == 39
+    assert any(name.startswith("FDP2") for name in env.action_names)  # index-finger deep flexor
+    assert env.control_units == [[i] for i in range(39)] and env.unit_names == env.action_names
+    obs = env.reset()
+    assert isinstance(obs, torch.Tensor) and obs.dtype == torch.float32 and obs.shape == (MYO_SHAPES[task],)
+    for action in random_actions(5, 39):
+        obs, reward, done, info = env.step(action)
+        # tensors only at the border: a tensor observation, Python numbers for everything else
+        assert isinstance(obs, torch.Tensor) and obs.dtype == torch.float32 and obs.shape == (MYO_SHAPES[task],)
+        assert type(reward) is float and type(done) is bool
+        assert set(info) == {"discount", "physics_error", "success"}
+        assert type(info["discount"]) is float and info["success"] in (0.0, 1.0)
+        if done:
+            break
+    env.close()
+
+
+@needs_myosuite
+def test_myo_episode_ends_at_the_task_time_limit():
+    """Pose: 100 MyoSuite steps; with zero excitation nothing terminates early, so the time limit
+    (a truncation: discount 1) ends the episode after 50 steps at action repeat 2."""
+    env = envs.make_env("myo_pose_hard", action_repeat=2)
+    env.reset()
+    steps, done = 0, False
+    while not done:
+        _, _, done, info = env.step(torch.zeros(39))
+        steps += 1
+    assert steps == 50 and info["discount"] == 1.0
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(torch.zeros(39))
+    env.close()
+
+
+@needs_myosuite
+def test_myo_terminal_has_discount_zero():
+    """Pen twirl ends (terminated) when the pen falls; that is a true terminal, discount 0."""
+    env = envs.make_env("myo_pen_twirl_hard", action_repeat=1)
+    env.reset()
+    done, steps = False, 0
+    while not done:
+        _, _, done, info = env.step(torch.ones(39))  # every muscle at full excitation
+        steps += 1
+    assert steps < 50 and info["discount"] == 0.0  # dropped before the 50-step limit
+    env.close()
+
+
+@needs_myosuite
+def test_myo_same_seed_same_trajectory_different_seed_differs():
+    def trajectory(seed):
+        env = envs.make_env("myo_pose_hard", seed=seed)
+        obs = [env.reset()] + [env.step(a)[0] for a in random_actions(4, 39)]
+        obs.append(env.reset())  # the second episode continues the seeded stream
+        env.close()
+        return torch.stack(obs)
+    a, b, c = trajectory(3), trajectory(3), trajectory(4)
+    assert torch.equal(a, b)
+    assert not torch.equal(a[0], c[0])     # the random target pose differs
+    assert not torch.equal(a[0], a[-1])    # and so does the next episode's
+
+
+@needs_myosuite
+def test_myo_pixels_and_render():
+    env = envs.make_env("myo_key_turn_hard", obs="pixels", size=32)
+    obs = env.reset()
+    assert obs.shape == (3, 32, 32) and obs.dtype == torch.uint8 and obs.float().std() > 5  # not blank
+    obs, _, _, _ = env.step(torch.zeros(39))
+    assert obs.shape == (3, 32, 32)
+    frame = env.render(48)
+    assert frame.shape == (48, 48, 3) and frame.dtype == torch.uint8
+    env.close()
+
+
+@needs_myosuite
+def test_myo_bad_actions():
+    env = envs.make_env("myo_pose_hard")
+    env.reset()
+    with pytest.raises(ValueError, match=r"\(39,\)"):
+        env.step(torch.zeros(21))
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(torch.full((39,), float("nan")))
+    env.close()

@@ -184,6 +184,19 @@ def test_joint_units_on_humanoid(tmp_path):
     assert len(freq) == 11        # humanoid's 21 actuators form 11 joints
 
 
+@pytest.mark.skipif(not __import__("envs").myosuite_available(), reason="myosuite is not installed")
+def test_myosuite_task_trains_and_reports_success(tmp_path):
+    """Pen twirl: 39 muscles and short episodes that end when the pen drops (true terminals)."""
+    d = run(tmp_path, "--task", "myo_pen_twirl_hard", "--action_repeat", "1", "--episode_frames", "0",
+            "--steps", "300", "--prefill", "150", "--eval_every", "100000", "--eval_episodes", "2")
+    rows = metrics(d)
+    assert any("wm_loss" in r for r in rows)
+    assert len([r for r in rows if "pref_freq" in r][-1]["pref_freq"]) == 39  # one unit per muscle
+    final = rows[-1]
+    assert final["env_steps"] == 300 and final["eval_success_rate"] in (0.0, 0.5, 1.0)
+    assert (d / "videos" / "eval.mp4").is_file()
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--bogus", "1"], "unrecognized arguments"),
     (["--steps", "-5"], "--steps"),
