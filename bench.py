@@ -144,6 +144,10 @@ VARIANTS = {
 }
 
 
+# Evaluation settings of the learning runs (flags of `bench.py learn`; the table names them where they differ).
+LEARN_DEFAULTS = {"eval_every": 10_000, "eval_episodes": 3}
+
+
 def run_dir(args, task, variant, seed):
     from pathlib import Path
     return Path(args.runs) / f"{task}-{variant}-s{seed}"
@@ -180,21 +184,25 @@ def bench_learn(args):
     for task in args.tasks:
         series, bands = {}, {}
         for variant in args.variants:
-            finals, walls, curves = [], [], []
+            finals, walls, curves, found = [], [], [], []
             for seed in args.seeds:
                 rows = [r for r in read_metrics(run_dir(args, task, variant, seed) / "metrics.jsonl")
                         if "eval_return_mean" in r]
-                if rows:
+                if rows and rows[-1]["env_steps"] >= args.steps:  # finished runs only, not ones still going
                     finals.append(rows[-1]["eval_return_mean"])
                     walls.append(rows[-1]["wall_s"])
                     curves.append({r["env_steps"]: r["eval_return_mean"] for r in rows})
+                    found.append(seed)
             if not finals:
                 continue
             mean, std = statistics.fmean(finals), statistics.pstdev(finals)
             frames = max(max(c) for c in curves)
             summary[f"{task}/{variant}"] = {"mean": round(mean, 1), "std": round(std, 1), "seeds": len(finals)}
-            seeds = " ".join(str(s) for s in args.seeds)
+            seeds = " ".join(str(s) for s in found)
             cmd = f"python bench.py learn --tasks {task} --variants {variant} --seeds {seeds} --steps {args.steps}"
+            for flag in ("eval_every", "eval_episodes"):  # name them where they differ from the defaults
+                if getattr(args, flag) != LEARN_DEFAULTS[flag]:
+                    cmd += f" --{flag} {getattr(args, flag)}"
             spread = f"{mean:.1f} +- {std:.1f}" if len(finals) > 1 else f"{mean:.1f} (one seed: no spread)"
             table.append(f"| {task} | {variant} | {frames} | {spread} | {len(finals)} | "
                          f"{sum(walls) / len(walls) / 60:.1f} min | `{cmd}` |")
@@ -227,8 +235,8 @@ def main(argv=None):
     p.add_argument("--variants", nargs="+", default=["focus", "dreamer"], choices=sorted(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=50_000)
-    p.add_argument("--eval_every", type=int, default=10_000)
-    p.add_argument("--eval_episodes", type=int, default=3)
+    p.add_argument("--eval_every", type=int, default=LEARN_DEFAULTS["eval_every"])
+    p.add_argument("--eval_episodes", type=int, default=LEARN_DEFAULTS["eval_episodes"])
     p.add_argument("--runs", default="runs/learn", help="where the runs go (one folder each)")
     p.add_argument("--results", default="results", help="where the table and curves go")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")

@@ -1,0 +1,35 @@
+"""bench.py learn --collect_only: the results table is computed from finished runs only."""
+
+import json
+import statistics
+
+import bench
+
+
+def fake_run(root, name, evals, wall=600.0):
+    """A run folder whose metrics.jsonl holds one evaluation row per (env_steps, return)."""
+    d = root / name
+    d.mkdir(parents=True)
+    rows = [{"env_steps": s, "wall_s": wall * s / max(evals)[0], "eval_return_mean": r} for s, r in evals]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_collect_uses_finished_runs_only(tmp_path, capsys):
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    fake_run(runs, "reacher_easy-focus-s0", [(10_000, 5.0), (20_000, 100.0)])
+    fake_run(runs, "reacher_easy-focus-s1", [(10_000, 7.0), (20_000, 300.0)])
+    fake_run(runs, "reacher_easy-focus-s2", [(10_000, 999.0)])          # still running: left out
+    fake_run(runs, "reacher_easy-dreamer-s0", [(10_000, 1.0), (20_000, 50.0)])
+    bench.main(["learn", "--collect_only", "--runs", str(runs), "--results", str(out), "--tasks", "reacher_easy",
+                "--variants", "focus", "dreamer", "--seeds", "0", "1", "2", "--steps", "20000", "--eval_episodes", "1"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["reacher_easy/focus"] == {"mean": 200.0, "std": round(statistics.pstdev([100.0, 300.0]), 1),
+                                             "seeds": 2}
+    assert summary["reacher_easy/dreamer"] == {"mean": 50.0, "std": 0.0, "seeds": 1}
+    table = (out / "table.md").read_text()
+    focus_row = next(line for line in table.splitlines() if "| focus |" in line)
+    assert "200.0 +- 100.0" in focus_row and "| 2 |" in focus_row
+    # the command names the seeds that were found and the non-default evaluation setting
+    assert "--seeds 0 1 --steps 20000 --eval_episodes 1`" in focus_row
+    assert "one seed: no spread" in next(line for line in table.splitlines() if "| dreamer |" in line)
+    assert (out / "reacher_easy.png").stat().st_size > 1000
