@@ -27,6 +27,7 @@ Usage:
 
 import difflib
 import importlib.util
+import logging
 import math
 import os
 import re
@@ -369,10 +370,18 @@ class MyoEnv:
         gym = _import_myosuite_gym()
         self.task, self.domain = task, "myo"
         self.obs_kind, self.action_repeat, self.size, self.seed = obs, action_repeat, size, seed
-        with warnings.catch_warnings():
-            # myosuite 3.0 warns about its own model builder on every make; nothing we can act on.
-            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-            self.gym_env = gym.make(MYO_TASKS[task])  # the wrapped gymnasium env (TimeLimit inside)
+        # myosuite 3.0's model builder makes MuJoCo warn "Attaching a spec with an empty prefix" on every
+        # make (as a Python warning, and through absl's logger once dm_control is imported). It is about
+        # saving the model, which we never do: both are silenced for the make, and only then.
+        absl_logger = logging.getLogger("absl")
+        level = absl_logger.level
+        absl_logger.setLevel(logging.ERROR)
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+                self.gym_env = gym.make(MYO_TASKS[task])  # the wrapped gymnasium env (TimeLimit inside)
+        finally:
+            absl_logger.setLevel(level)
         self.model, self.data = self.gym_env.unwrapped.model, self.gym_env.unwrapped.data  # MjModel, MjData
 
         self.action_dim = int(self.gym_env.action_space.shape[0])  # 39
