@@ -4,6 +4,8 @@
     python bench.py throughput    # ms per world-model / actor-critic update (tiny and paper sizes), env frames/s
     python bench.py learn --tasks cartpole_balance --variants focus dreamer --seeds 0 1 2 --steps 50000
                                   # runs train.py for every (task, variant, seed), then tabulates and plots
+    python bench.py random --tasks cartpole_balance humanoid_stand
+                                  # return of uniform random actions on the evaluation seed (a baseline)
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
 The models are untrained: the cost of a planning call or an update does not depend on the weights.
@@ -220,6 +222,31 @@ def bench_learn(args):
     print(json.dumps(summary))
 
 
+# ----------------------------------------------------------------------------------------------
+# random: the random-policy baseline of the results tables
+# ----------------------------------------------------------------------------------------------
+
+def bench_random(args):
+    """Uniform actions in [-1, 1] for whole episodes, on the env train.py evaluates on (seed 0 + 10,000)."""
+    out = {}
+    for task in args.tasks:
+        env = envs.make_env(task, seed=10_000, action_repeat=args.action_repeat)
+        g = torch.Generator().manual_seed(0)
+        returns = []
+        for _ in range(args.episodes):
+            env.reset()
+            done, ret = False, 0.0
+            while not done:
+                _, reward, done, _ = env.step(torch.rand(env.action_dim, generator=g) * 2 - 1)
+                ret += reward
+            returns.append(ret)
+        env.close()
+        out[task] = {"mean": round(statistics.fmean(returns), 1), "std": round(statistics.pstdev(returns), 1),
+                     "episodes": args.episodes}
+        print(f"{task}: random-policy return {out[task]['mean']} +- {out[task]['std']} over {args.episodes} episodes")
+    print(json.dumps(out))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -240,8 +267,13 @@ def main(argv=None):
     p.add_argument("--runs", default="runs/learn", help="where the runs go (one folder each)")
     p.add_argument("--results", default="results", help="where the table and curves go")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
+    p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
+    p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--action_repeat", type=int, default=2)
     args = parser.parse_args(argv)
-    {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn}[args.command](args)
+    {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
+     "random": bench_random}[args.command](args)
 
 
 if __name__ == "__main__":

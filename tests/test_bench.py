@@ -33,3 +33,13 @@ def test_collect_uses_finished_runs_only(tmp_path, capsys):
     assert "--seeds 0 1 --steps 20000 --eval_episodes 1`" in focus_row
     assert "one seed: no spread" in next(line for line in table.splitlines() if "| dreamer |" in line)
     assert (out / "reacher_easy.png").stat().st_size > 1000
+
+
+def test_random_baseline_is_reproducible(capsys):
+    argv = ["random", "--tasks", "reacher_easy", "--episodes", "2"]
+    bench.main(argv)
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    bench.main(argv)
+    second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert first == second and first["reacher_easy"]["episodes"] == 2
+    assert 0.0 <= first["reacher_easy"]["mean"] <= 1000.0  # DMC returns lie in [0, 1000]
