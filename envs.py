@@ -339,8 +339,10 @@ def _check_size(size):
 # MyoSuite (optional): the paper's hard hand tasks behind the same API
 # ---------------------------------------------------------------------------------------------
 
-# All three hand models carry this camera; it shows the whole hand from the side (and the key or pen).
-_MYO_CAMERA = "hand_side_inter"
+# Camera for pixels and render(), per task: the side views of the hand. On pen twirl the inner side
+# view is mostly covered by the (large, yellow) target sphere, so that task uses the outer one.
+_MYO_CAMERA = {"myo_key_turn_hard": "hand_side_inter", "myo_pen_twirl_hard": "hand_side_exter",
+               "myo_pose_hard": "hand_side_inter"}
 
 
 def _import_myosuite_gym():
@@ -348,7 +350,11 @@ def _import_myosuite_gym():
     if not myosuite_available():
         raise ImportError(f"the MyoSuite tasks ({', '.join(MYO_TASKS)}) need the myosuite package, "
                           f"which is not installed: {MYO_INSTALL}")
-    from myosuite.utils import gym  # registers the myo* ids with gymnasium
+    try:
+        from myosuite.utils import gym  # registers the myo* ids with gymnasium
+    except ImportError as err:  # installed, but broken (e.g. a dependency missing)
+        raise ImportError(f"myosuite is installed but cannot be imported ({err}); "
+                          f"reinstall it with: {MYO_INSTALL}") from err
     return gym
 
 
@@ -357,9 +363,12 @@ class MyoEnv:
 
     A "frame" here is one step of the MyoSuite env, which itself runs `frame_skip` MuJoCo steps
     (10 for key turn and pose, 5 for pen twirl), as TD-MPC2 and the MyoSuite papers count them;
-    `action_repeat` repeats on top of that. Actions: 39 muscle excitations, the agent's [-1, 1]
-    handed over as is (MyoSuite maps [-1, 1] onto muscle activations in [0, 1] itself).
-    info also holds 'success': 1.0 when the task reports the goal as solved at that step, else 0.0.
+    `action_repeat` repeats on top of that. Actions: 39 muscle commands, the agent's [-1, 1] handed
+    over as is; MyoSuite turns them into excitations with sigmoid(5 (a - 0.5)), about 0.0006 to 0.92.
+    info also holds 'success': 1.0 when the task reports its goal as solved ("solved" in MyoSuite's
+    info) at the last MyoSuite step of the agent's step, else 0.0. Key turn: key turned past 2 pi;
+    pen twirl: pen orientation within cos > 0.95 of the target (a dropped pen ends the episode);
+    pose: joint-angle distance to the target pose below 0.7 rad.
 
     NOTE (not in the paper): the paper used an older MyoSuite; myosuite 3.0's rewards and observations
     may differ from those, so returns here are not comparable with Fig. 3's numbers.
@@ -424,23 +433,27 @@ class MyoEnv:
             reward += float(r)
             success = float(bool(info.get("solved", False)))
             self._frames += 1
-            if terminated:  # the task's own end (pen dropped, simulation unstable): a true terminal
+            # (myosuite 3.0's own check, the one its MjInstabilityTerminationWrapper calls)
+            unstable = getattr(self.gym_env.unwrapped, "_check_mj_instability_termination", lambda: False)
+            if terminated and unstable():
+                # The simulation diverged: MuJoCo has already reset the state to the model's default
+                # pose, and myosuite's wrapper reports it as terminated. We end the episode as Env does
+                # on a dm_control PhysicsError instead: a truncation (discount 1, not a terminal the
+                # continue head should learn), handing out the last good observation again.
+                self._done = True
+                return self._obs, reward, True, {"discount": 1.0, "physics_error": True, "success": 0.0}
+            if terminated:  # the task's own end (e.g. the pen dropped): a true terminal
                 discount, self._done = 0.0, True
                 break
             if truncated or (self.max_frames and self._frames >= self.max_frames):  # a time limit
                 self._done = True
                 break
         obs = self._observe(observation)
-        if self.obs_kind == "state" and not bool(torch.isfinite(obs).all()):
-            # The simulation diverged without the task noticing: end the episode as Env does on a
-            # dm_control PhysicsError (a truncation; the last good observation is handed out again).
-            self._done = True
-            return self._obs, reward, True, {"discount": 1.0, "physics_error": True, "success": success}
         self._obs = obs
         return obs, reward, self._done, {"discount": discount, "physics_error": False, "success": success}
 
     def render(self, size=None):
-        """RGB image of the current state from the side camera: uint8 tensor [size, size, 3]."""
+        """RGB image of the current state from a side camera (_MYO_CAMERA): uint8 tensor [size, size, 3]."""
         size = self.size if size is None else size
         _check_size(size)
         import mujoco  # installed with dm_control; only the renderer is needed here
@@ -449,7 +462,7 @@ class MyoEnv:
         if side not in self._renderers:
             self._renderers[side] = mujoco.Renderer(self.model, side, side)
         renderer = self._renderers[side]
-        renderer.update_scene(self.data, camera=_MYO_CAMERA)
+        renderer.update_scene(self.data, camera=_MYO_CAMERA[self.task])
         image = renderer.render()  # array (side, side, 3), a fresh copy
         if side != size:
             image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)

@@ -61,7 +61,7 @@ class Config:
     eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
     log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
     checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})
-    episode_frames: int = field(default=0, metadata={"help": "truncate episodes after this many env frames (0 = the task's limit, 1000 in DMC)"})
+    episode_frames: int = field(default=0, metadata={"help": "truncate episodes after this many env frames (0 = the task's limit: 1000 in DMC, 50-200 in MyoSuite)"})
     replay_capacity: int = field(default=1_000_000, metadata={"help": "replay size in stored steps; oldest whole episodes are evicted (FIFO)"})
     # ---- world model (DreamerV3, Appendix A) ----
     batch_size: int = field(default=16, metadata={"help": "B: replay windows per world-model update"})
@@ -749,7 +749,8 @@ def train(cfg, resume=False):
             bar.update(cfg.action_repeat)
 
             # ---- lines 3-17: train_ratio replayed steps per env frame ----
-            if counters["env_steps"] > cfg.prefill and replay.num_episodes:
+            # (windows may cross episodes, but the buffer must hold at least one window of T rows)
+            if counters["env_steps"] > cfg.prefill and len(replay) >= cfg.batch_length:
                 counters["updates_due"] += cfg.action_repeat * cfg.train_ratio / (cfg.batch_size * cfg.batch_length)
                 while counters["updates_due"] >= 1:
                     latest = update(cfg, wm, agent, replay, generators, device)
@@ -812,7 +813,10 @@ def run_eval(cfg, wm, agent, generator, record=False):
     from planner import make_planner
     env = envs.make_env(cfg.task, seed=cfg.seed + 10_000, **env_options(cfg))
     acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
-    returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
+    try:
+        returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
+    finally:
+        env.close()  # frees the simulator and its rendering contexts
     out = {"eval_return_mean": statistics.fmean(returns), "eval_return_std": statistics.pstdev(returns),
            "eval_returns": returns}
     successes = trace.pop("success")

@@ -365,7 +365,7 @@ def test_myo_tasks_make_reset_step(task):
 
 @needs_myosuite
 def test_myo_episode_ends_at_the_task_time_limit():
-    """Pose: 100 MyoSuite steps; with zero excitation nothing terminates early, so the time limit
+    """Pose: 100 MyoSuite steps; with action 0 (low excitation) nothing terminates early, so the time limit
     (a truncation: discount 1) ends the episode after 50 steps at action repeat 2."""
     env = envs.make_env("myo_pose_hard", action_repeat=2)
     env.reset()
@@ -426,4 +426,36 @@ def test_myo_bad_actions():
         env.step(torch.zeros(21))
     with pytest.raises(ValueError, match="non-finite"):
         env.step(torch.full((39,), float("nan")))
+    env.close()
+
+
+@needs_myosuite
+def test_myo_success_is_reported():
+    """Put the pose hand exactly at its target pose: the task calls that solved, and so does info."""
+    env = envs.make_env("myo_pose_hard", action_repeat=1)
+    env.reset()
+    _, _, _, info = env.step(torch.zeros(39))
+    assert info["success"] == 0.0                   # the random target is far from the start pose
+    task = env.gym_env.unwrapped
+    task.data.qpos[:] = task.target_jnt_value       # (myosuite's own attribute: the target joint angles)
+    task.data.qvel[:] = 0.0
+    _, _, _, info = env.step(torch.zeros(39))
+    assert info["success"] == 1.0
+    env.close()
+
+
+@needs_myosuite
+def test_myo_unstable_simulation_is_a_truncation_not_a_terminal():
+    """As for dm_control's PhysicsError: a blow-up ends the episode with discount 1 and the last
+    good observation, not as a terminal state the continue head would learn."""
+    env = envs.make_env("myo_key_turn_hard", action_repeat=1)
+    env.reset()
+    before, _, _, _ = env.step(torch.zeros(39))
+    env.gym_env.unwrapped.data.qvel[:] = 1e12       # make the next MuJoCo step diverge
+    obs, _, done, info = env.step(torch.zeros(39))
+    assert done and info["physics_error"] and info["discount"] == 1.0
+    assert torch.equal(obs, before)
+    env.reset()                                     # and the env recovers
+    _, _, _, info = env.step(torch.zeros(39))
+    assert not info["physics_error"]
     env.close()

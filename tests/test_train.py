@@ -184,6 +184,13 @@ def test_joint_units_on_humanoid(tmp_path):
     assert len(freq) == 11        # humanoid's 21 actuators form 11 joints
 
 
+def test_episodes_shorter_than_batch_length(tmp_path):
+    """11-row episodes, 16-step windows: training waits for 16 stored rows, then samples across episodes."""
+    d = run(tmp_path, "--episode_frames", "20", "--batch_length", "16", "--prefill", "0", "--steps", "100",
+            "--eval_every", "100000")
+    assert any("wm_loss" in r for r in metrics(d))
+
+
 @pytest.mark.skipif(not __import__("envs").myosuite_available(), reason="myosuite is not installed")
 def test_myosuite_task_trains_and_reports_success(tmp_path):
     """Pen twirl: 39 muscles and short episodes that end when the pen drops (true terminals)."""
