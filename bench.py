@@ -22,7 +22,7 @@ import torch
 import envs
 from focus import Focus
 from planner import make_planner
-from train import PRESETS, Config, Replay, update
+from train import EVAL_SEED_OFFSET, PRESETS, Config, Replay, update
 from world_model import WorldModel
 
 
@@ -227,10 +227,10 @@ def bench_learn(args):
 # ----------------------------------------------------------------------------------------------
 
 def bench_random(args):
-    """Uniform actions in [-1, 1] for whole episodes, on the env train.py evaluates on (seed 0 + 10,000)."""
+    """Uniform actions in [-1, 1] for whole episodes, on the env train.py evaluates seed 0 on."""
     out = {}
     for task in args.tasks:
-        env = envs.make_env(task, seed=10_000, action_repeat=args.action_repeat)
+        env = envs.make_env(task, seed=0 + EVAL_SEED_OFFSET, action_repeat=args.action_repeat)
         g = torch.Generator().manual_seed(0)
         returns = []
         for _ in range(args.episodes):

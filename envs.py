@@ -262,19 +262,11 @@ class Env:
 
     def render(self, size=None):
         """RGB image of the current state from the observation camera: uint8 tensor [size, size, 3]."""
-        size = self.size if size is None else size
-        _check_size(size)
-        # MuJoCo renders into an offscreen buffer of fixed size (640x480 unless the model says otherwise).
-        # NOTE (not in the paper): larger images are rendered at the largest square that fits and
-        # upscaled with OpenCV, so that render(512) for videos works on every domain.
-        vis = self.dmc.physics.model.vis.global_
-        side = min(size, int(vis.offwidth), int(vis.offheight))
-        image = self.dmc.physics.render(height=side, width=side, camera_id=self.camera)  # array (side, side, 3)
-        if side != size:
-            image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+        physics = self.dmc.physics
         # dm_control returns a vertically flipped *view* (negative strides), which torch cannot wrap:
         # .copy() makes it a plain contiguous array first.
-        return torch.as_tensor(image.copy(), dtype=torch.uint8)  # (size, size, 3)
+        return _square_image(lambda side: physics.render(height=side, width=side, camera_id=self.camera).copy(),
+                             physics.model.vis.global_, self.size if size is None else size)
 
     def close(self):
         """Free the simulator and its rendering context."""
@@ -333,6 +325,22 @@ def _check_action(action, action_dim, task):
 def _check_size(size):
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
         raise ValueError(f"size must be an int >= 1, got {size!r}")
+
+
+def _square_image(render_side, vis, size):
+    """A size x size RGB image as a uint8 tensor [size, size, 3], from `render_side(side)`, which renders
+    a side x side array; `vis` is the model's vis.global_ (it holds the offscreen buffer size).
+
+    MuJoCo renders into an offscreen buffer of fixed size (640x480 unless the model says otherwise).
+    NOTE (not in the paper): larger images are rendered at the largest square that fits and upscaled
+    with OpenCV, so that render(512) for videos works on every domain.
+    """
+    _check_size(size)
+    side = min(size, int(vis.offwidth), int(vis.offheight))
+    image = render_side(side)  # array (side, side, 3)
+    if side != size:
+        image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+    return torch.as_tensor(image, dtype=torch.uint8)  # (size, size, 3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,6 +413,9 @@ class MyoEnv:
         self.control_units = [[i] for i in range(self.action_dim)]
         self.unit_names = list(self.action_names)
 
+        # Did the simulation blow up since the last reset? myosuite 3.0's own check (the one its
+        # MjInstabilityTerminationWrapper calls), private, hence the fallback.
+        self._unstable = getattr(self.gym_env.unwrapped, "_check_mj_instability_termination", lambda: False)
         self._renderers = {}  # side -> mujoco.Renderer, made on first use (each holds a GL context)
         self._obs, self._done = None, True
         self._seeded = False  # the first reset seeds the task's random stream, later ones continue it
@@ -433,9 +444,7 @@ class MyoEnv:
             reward += float(r)
             success = float(bool(info.get("solved", False)))
             self._frames += 1
-            # (myosuite 3.0's own check, the one its MjInstabilityTerminationWrapper calls)
-            unstable = getattr(self.gym_env.unwrapped, "_check_mj_instability_termination", lambda: False)
-            if terminated and unstable():
+            if terminated and self._unstable():
                 # The simulation diverged: MuJoCo has already reset the state to the model's default
                 # pose, and myosuite's wrapper reports it as terminated. We end the episode as Env does
                 # on a dm_control PhysicsError instead: a truncation (discount 1, not a terminal the
@@ -454,19 +463,14 @@ class MyoEnv:
 
     def render(self, size=None):
         """RGB image of the current state from a side camera (_MYO_CAMERA): uint8 tensor [size, size, 3]."""
-        size = self.size if size is None else size
-        _check_size(size)
-        import mujoco  # installed with dm_control; only the renderer is needed here
-        vis = self.model.vis.global_
-        side = min(size, int(vis.offwidth), int(vis.offheight))  # offscreen buffer limit, as in Env
-        if side not in self._renderers:
-            self._renderers[side] = mujoco.Renderer(self.model, side, side)
-        renderer = self._renderers[side]
-        renderer.update_scene(self.data, camera=_MYO_CAMERA[self.task])
-        image = renderer.render()  # array (side, side, 3), a fresh copy
-        if side != size:
-            image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
-        return torch.as_tensor(image, dtype=torch.uint8)  # (size, size, 3)
+        def render_side(side):
+            import mujoco  # installed with dm_control; only the renderer is needed here
+            if side not in self._renderers:
+                self._renderers[side] = mujoco.Renderer(self.model, side, side)
+            renderer = self._renderers[side]
+            renderer.update_scene(self.data, camera=_MYO_CAMERA[self.task])
+            return renderer.render()  # array (side, side, 3), a fresh copy
+        return _square_image(render_side, self.model.vis.global_, self.size if size is None else size)
 
     def close(self):
         """Free the renderers and the simulator."""

@@ -807,11 +807,15 @@ def train(cfg, resume=False):
         raise SystemExit(1)
 
 
+# Evaluation episodes run on their own env, seeded apart from the training env's (seed * 100_003 + episode).
+EVAL_SEED_OFFSET = 10_000
+
+
 def run_eval(cfg, wm, agent, generator, record=False):
     """Evaluation episodes with the planner, on their own env (same seed every time: comparable)."""
     import envs
     from planner import make_planner
-    env = envs.make_env(cfg.task, seed=cfg.seed + 10_000, **env_options(cfg))
+    env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
     acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
     try:
         returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
