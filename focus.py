@@ -256,16 +256,21 @@ class Focus(nn.Module):
         """
         H, N_c = self.cfg.horizon, self.n_c
         state = start
-        feats, values, rewards, conts, prompts = [wm.rssm.feat(state)], [], [], [], []
+        feats, values, rewards, conts, prompts, stds = [wm.rssm.feat(state)], [], [], [], [], []
         values.append(self.value(feats[0]))
         first = {}
         for t in range(H):
-            feat = feats[-1].expand(N_c, *feats[-1].shape)             # [N_c, N, F]
+            # NOTE (not in the paper): both policies see sg(s_t), as in DreamerV3 and dreamerv3-torch
+            # (`actor(sg(s))`). The return still reaches a_t through the dynamics s_{t+1} = f(s_t, a_t);
+            # what is cut is the path s_t -> pi(s_t) -> a_t, which would let the actor change earlier
+            # actions just to put the policy's *input* somewhere more convenient.
+            feat = feats[-1].detach().expand(N_c, *feats[-1].shape)    # [N_c, N, F]
             u, u_units, probs = self.prompt(feat, generator)            # line 10: u [N_c, N, D]
             mean, std = self.policy(feat, u)                            # line 11: [N_c, N, D]
             action = sample_action(mean, std, generator)                # [N_c, N, D]
             if t == 0:                                                  # line 13: first step only
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
+            stds.append(std.detach().mean())
             # line 12: N_c next states from one batched prior step
             rep = {k: v.expand(N_c, *v.shape).flatten(0, 1) for k, v in state.items()}  # [N_c*N, ...]
             nxt = wm.rssm.imagine_step(rep, action.flatten(0, 1), generator)
@@ -286,9 +291,20 @@ class Focus(nn.Module):
         if self.use_prompt and N_c > 1:
             traj["div"] = diversity_loss(first["mean"], first["std"], first["u"])   # Eq. 3
             traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4
+            if self.cfg.div_cst_norm == "mean":
+                # NOTE (not in the paper): Eq. 3-4 are sums over N_c^2 prompt pairs and all D action
+                # dimensions, so at weight 1 they grow with N_c^2 * D (336 terms on humanoid) while the
+                # normalised return -V^lambda / S stays of order 1: measured on walker_stand, the
+                # literal L_div was -17.6 against a return term of about 1, and it drove the policy's
+                # entropy from 4.7 to 0.25. We divide both sums by N_c^2 * D (a mean per pair and
+                # dimension), which keeps their weight independent of the task's action size.
+                # `--div_cst_norm sum` restores the literal sums (the ablation).
+                traj["div"] = traj["div"] / (N_c * N_c * self.action_dim)
+                traj["cst"] = traj["cst"] / (N_c * N_c * self.action_dim)
         else:
             traj["div"] = traj["cst"] = torch.zeros((), device=start["deter"].device)
         traj["first"] = first
+        traj["action_std"] = torch.stack(stds).mean()                  # diagnostics: mean std of pi_phi2
         return traj
 
     # -- Algorithm 1, line 16: Eq. 5 ---------------------------------------------------------------
@@ -349,6 +365,7 @@ class Focus(nn.Module):
             "imag_return": ret.mean().item(), "imag_reward": traj["reward"].mean().item(),
             "value_error": (traj["value"][:-1] - ret).abs().mean().item(),
             "actor_grad_norm": actor_grad.item(), "critic_grad_norm": critic_grad.item(),
+            "action_std": traj["action_std"].item(), "imag_value": traj["value"].mean().item(),
         }
         if self.use_prompt:
             freq = traj["first"]["u_units"].detach().round().mean((0, 1))      # [U] selection frequency

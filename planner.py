@@ -88,6 +88,11 @@ class SMCPlanner:
                 feat, value, root = feat[idx], value[idx], root[idx]
                 u = None if u is None else u[idx]
                 log_w = torch.zeros_like(log_w)
+        # NOTE (not in the paper): Eq. 6 weighs by exp(A) in raw reward units, so how greedy the draw
+        # is depends on the task's reward scale. `--smc_temp` and `--smc_retnorm` divide the log-weights
+        # by a temperature and by the actor's return scale S (DreamerV3's return normalisation);
+        # the defaults (1, off) are Eq. 6 as printed.
+        log_w = log_w / (cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0))
         n = _draw(log_w, generator)                                 # line 31: tau_n ~ Categorical(w)
         action = first_action[root[n]]                              # line 32: its first action
         # END ASSIGNMENT smc_planning

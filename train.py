@@ -89,6 +89,7 @@ class Config:
     n_c: int = field(default=4, metadata={"help": "N_c: candidate prompts/actions per imagination step (forced to 1 with preference=off)"})
     div_scale: float = field(default=1.0, metadata={"help": "weight of the diversity loss L_div (Eq. 3)"})
     cst_scale: float = field(default=1.0, metadata={"help": "weight of the consistency loss L_cst (Eq. 4)"})
+    div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_lr: float = field(default=3e-5, metadata={"help": "actor (preference + interaction policy) Adam learning rate"})
     critic_lr: float = field(default=3e-5, metadata={"help": "critic Adam learning rate"})
     ac_eps: float = field(default=1e-5, metadata={"help": "actor and critic Adam epsilon"})
@@ -104,6 +105,8 @@ class Config:
     planner: str = field(default="smc", metadata={"help": "action selection: smc (Eq. 6) | cem | mppi | policy (no planning)"})
     n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
     plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
+    smc_temp: float = field(default=1.0, metadata={"help": "SMC: particles are drawn from softmax(log w / (smc_temp * scale)); 1 = Eq. 6"})
+    smc_retnorm: bool = field(default=False, metadata={"help": "SMC: scale = the actor's return scale S (else 1, Eq. 6 as printed)"})
     smc_loglik: bool = field(default=False, metadata={"help": "add the policy log-likelihood to the SMC weights"})
     smc_resample: bool = field(default=False, metadata={"help": "resample SMC particles at every planning step"})
     cem_iters: int = field(default=6, metadata={"help": "CEM refit iterations"})
@@ -145,6 +148,7 @@ CHOICES = {
     "preference": ("on", "off"),
     "prompt": ("bernoulli", "gumbel_topk"),
     "planner": ("smc", "cem", "mppi", "policy"),
+    "div_cst_norm": ("mean", "sum"),
 }
 
 
@@ -210,7 +214,7 @@ def validate(cfg: Config) -> None:
     for name in ("prefill", "eval_episodes", "episode_frames", "imag_starts", "mppi_policy_samples", "train_ratio", "free_nats",
                  "pred_scale", "dyn_scale", "rep_scale", "eta", "div_scale", "cst_scale", "slow_critic_scale"):
         need(getattr(c, name) >= 0, f"--{name} must be >= 0 (got {getattr(c, name)})")
-    for name in ("checkpoint_every_s", "wm_lr", "wm_eps", "wm_clip", "actor_lr", "critic_lr", "ac_eps", "ac_clip",
+    for name in ("checkpoint_every_s", "smc_temp", "wm_lr", "wm_eps", "wm_clip", "actor_lr", "critic_lr", "ac_eps", "ac_clip",
                  "mppi_temperature"):
         need(getattr(c, name) > 0, f"--{name} must be > 0 (got {getattr(c, name)})")
 
@@ -471,6 +475,8 @@ class Acting:
         embed = self.wm.embed(obs[None].to(self.device))                         # [1, E]
         self.state, _ = self.wm.rssm.obs_step(state, self.prev_action, embed, is_first, generator)
         action, info = self.planner.act(self.state, generator)                   # [A]
+        # diagnostics: the critic's value at the real state, for the value-calibration plot
+        info["value"] = self.planner.agent.value(self.wm.rssm.feat(self.state))[0].item()
         self.prev_action = action[None]
         return action.cpu(), info
 
@@ -482,11 +488,32 @@ class EpisodeRecorder:
         self.rows = {"obs": [obs], "action": [torch.zeros(action_dim)], "reward": [0.0],
                      "is_first": [True], "cont": [1.0]}
         self.ret = 0.0
+        self.values = []   # v(s_t) at the real states the agent acted from (none for random actions)
 
-    def add(self, obs, action, reward, discount):
+    def add(self, obs, action, reward, discount, value=None):
         for k, v in zip(("obs", "action", "reward", "is_first", "cont"), (obs, action, reward, False, discount)):
             self.rows[k].append(v)
         self.ret += reward
+        if value is not None:
+            self.values.append(value)
+
+    def calibration(self, gamma, first=100):
+        """Value calibration: the critic's mean v(s_t) over the episode's first `first` decisions,
+        and the mean discounted return G_t = sum_k gamma^k r_{t+k+1} actually obtained from them.
+
+        A critic that has learned the task's value makes the two agree. The sum stops at the
+        episode's end: from decision 100 of a 500-decision DMC episode the missing tail weighs
+        gamma^400 (2 % at gamma = 0.99). Returns None when the episode was not acted by the agent.
+        """
+        rewards, cont = self.rows["reward"], self.rows["cont"]
+        n = min(first, len(self.values))
+        if n == 0:
+            return None
+        G, returns = 0.0, [0.0] * len(rewards)
+        for t in reversed(range(len(rewards) - 1)):          # G_t from the rewards that arrive after o_t
+            G = rewards[t + 1] + gamma * cont[t + 1] * G
+            returns[t] = G
+        return {"calib_value": statistics.fmean(self.values[:n]), "calib_return": statistics.fmean(returns[:n])}
 
     def episode(self):
         r = self.rows
@@ -593,6 +620,18 @@ def make_plots(logdir, unit_names, trace=None):
                     "Episode return", "env frames", "return", logdir / "plots" / "learning_curve.png")
     plots.line_plot({k: curve(k) for k in ("wm_recon", "wm_reward_nll", "wm_kl", "wm_loss")},
                     "World-model losses", "env frames", "loss", logdir / "plots" / "losses.png")
+    # Is the critic learning? Its value at the real states the agent acted from, against the
+    # discounted return those states actually led to (EpisodeRecorder.calibration), and the imagined
+    # lambda-return it is trained on.
+    plots.line_plot({"critic v(s_t) at real states": curve("calib_value"),
+                     "discounted return obtained from s_t": curve("calib_return"),
+                     "imagined lambda-return (critic target)": curve("imag_return"),
+                     "return scale S": curve("return_scale")},
+                    "Value calibration (first 100 decisions of each training episode)", "env frames",
+                    "value", logdir / "plots" / "value_calibration.png")
+    plots.line_plot({"action std of pi_phi2": curve("action_std"), "prompt density": curve("prompt_density")},
+                    "Policy: action std and share of control units selected", "env frames", "",
+                    logdir / "plots" / "policy.png")
     if trace and trace["prompt"]:
         prompt = torch.stack(trace["prompt"])                                   # [T, U] chosen prompts
         probs = torch.stack(trace["probs"])                                     # [T, U] pi_phi1(s_t)
@@ -701,6 +740,7 @@ def train(cfg, resume=False):
     acting = Acting(wm, planner, env.action_dim, device)
     metrics_file = open(logdir / "metrics.jsonl", "a")
     history, episode_returns, latest = [], [], None   # metrics since the last log line; the newest update
+    calibration = []                                  # value calibration of the episodes since then
     safe = dict(counters)            # counters as of the last finished episode (what a checkpoint keeps)
     session_start, start_steps = time.time(), counters["env_steps"]
     start_wall = session_start - counters["wall_s"]     # wall_s counts over resumes
@@ -725,10 +765,12 @@ def train(cfg, resume=False):
             row["updates_per_s"] = len(history) / max(now - last_log[0], 1e-9)
         if episode_returns:
             row["episode_return"] = sum(episode_returns) / len(episode_returns)
+        if calibration:
+            row.update(mean_metrics(calibration))
         row.update(extra or {})
         metrics_file.write(json.dumps(row) + "\n")
         metrics_file.flush()
-        history.clear(), episode_returns.clear()
+        history.clear(), episode_returns.clear(), calibration.clear()
         counters["next_log"] = counters["env_steps"] + cfg.log_every
         last_log = (now, counters["env_steps"])
 
@@ -739,12 +781,14 @@ def train(cfg, resume=False):
         rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
         while counters["env_steps"] < cfg.steps:
             # ---- lines 20-33: act (random actions during prefill, line 1) ----
+            value = None
             if use_planner:
-                action, _ = acting(obs, generators["model"])
+                action, act_info = acting(obs, generators["model"])
+                value = act_info["value"]
             else:
                 action = torch.rand(env.action_dim, generator=generators["cpu"]) * 2 - 1
             obs, reward, done, info = env.step(action)
-            rec.add(obs, action, reward, info["discount"])
+            rec.add(obs, action, reward, info["discount"], value)
             counters["env_steps"] += cfg.action_repeat
             bar.update(cfg.action_repeat)
 
@@ -765,6 +809,9 @@ def train(cfg, resume=False):
                 replay.add_episode(rec.episode())
                 counters["episodes"] += 1
                 episode_returns.append(rec.ret)
+                calib = rec.calibration(cfg.gamma)
+                if calib:
+                    calibration.append(calib)
                 bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
                                 "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
                 obs = env.reset()
