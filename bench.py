@@ -223,6 +223,91 @@ def bench_learn(args):
 
 
 # ----------------------------------------------------------------------------------------------
+# sweep: flag sets x tasks x seeds, for choosing the tiny preset's defaults
+# ----------------------------------------------------------------------------------------------
+
+# Named flag sets on top of the current defaults. `python bench.py sweep --sets NAME ...` reruns any of
+# them; the table in results/sweep.md names the commit and the flags of every row.
+SWEEP_SETS = {
+    "defaults": [],
+    "flat": ["--preference", "off"],
+}
+
+
+def run_parallel(cmds, jobs):
+    """Run shell-free commands, `jobs` at a time, each with one torch thread when jobs > 1
+    (two multi-threaded torch processes on two cores slow each other down many times over)."""
+    import os
+    import subprocess
+    env = dict(os.environ, **({"OMP_NUM_THREADS": "1"} if jobs > 1 else {}))
+    running = []
+    for cmd, log in cmds:
+        while len([p for p in running if p.poll() is None]) >= jobs:
+            time.sleep(2)
+        print("$", " ".join(cmd), ">", log, flush=True)
+        running.append(subprocess.Popen(cmd, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT))
+    for p in running:
+        p.wait()
+
+
+def run_summary(rows, steps):
+    """Final eval return, area under the eval curve (mean over evaluations), wall minutes; None if unfinished."""
+    evals = [r for r in rows if "eval_return_mean" in r]
+    if not evals or evals[-1]["env_steps"] < steps:
+        return None
+    return {"final": evals[-1]["eval_return_mean"], "auc": statistics.fmean(r["eval_return_mean"] for r in evals),
+            "minutes": evals[-1]["wall_s"] / 60}
+
+
+def bench_sweep(args):
+    import subprocess
+    from pathlib import Path
+    from train import read_metrics
+    runs = Path(args.runs)
+    runs.mkdir(parents=True, exist_ok=True)
+    cmds = []
+    for name in args.sets:
+        for task in args.tasks:
+            for seed in args.seeds:
+                d = runs / f"{task}-{name}-s{seed}"
+                if args.collect_only or run_summary(read_metrics(d / "metrics.jsonl"), args.steps):
+                    continue
+                cmds.append(([sys.executable, "train.py", "--task", task, "--seed", str(seed), "--steps",
+                              str(args.steps), "--logdir", str(d), "--eval_every", str(args.eval_every),
+                              "--eval_episodes", str(args.eval_episodes), *SWEEP_SETS[name]],
+                             str(d) + ".log"))
+    run_parallel(cmds, args.jobs)
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    table = [f"Commit {commit}; `python bench.py sweep --sets {' '.join(args.sets)} --tasks {' '.join(args.tasks)} "
+             f"--seeds {' '.join(map(str, args.seeds))} --steps {args.steps}`; final = last evaluation "
+             f"({args.eval_episodes} episodes), AUC = mean over the evaluations every {args.eval_every} frames; "
+             "mean +- std over seeds.", "",
+             "| set | flags | task | seeds | final return | AUC return | min per run | AUC per min |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    out = {}
+    for name in args.sets:
+        for task in args.tasks:
+            found = {seed: run_summary(read_metrics(runs / f"{task}-{name}-s{seed}" / "metrics.jsonl"), args.steps)
+                     for seed in args.seeds}
+            found = {k: v for k, v in found.items() if v}
+            if not found:
+                continue
+            col = lambda key: [v[key] for v in found.values()]
+            ms = lambda xs: f"{statistics.fmean(xs):.1f}" + (f" +- {statistics.pstdev(xs):.1f}" if len(xs) > 1 else "")
+            minutes = statistics.fmean(col("minutes"))
+            table.append(f"| {name} | `{' '.join(SWEEP_SETS[name]) or '(defaults)'}` | {task} | "
+                         f"{' '.join(map(str, found))} | {ms(col('final'))} | {ms(col('auc'))} | {minutes:.1f} | "
+                         f"{statistics.fmean(col('auc')) / minutes:.1f} |")
+            out[f"{task}/{name}"] = {"final": round(statistics.fmean(col("final")), 1),
+                                     "auc": round(statistics.fmean(col("auc")), 1), "seeds": len(found)}
+    print("\n".join(table))
+    if args.table:
+        Path(args.table).write_text("\n".join(table) + "\n")
+    print(json.dumps(out))
+
+
+# ----------------------------------------------------------------------------------------------
 # random: the random-policy baseline of the results tables
 # ----------------------------------------------------------------------------------------------
 
@@ -267,13 +352,24 @@ def main(argv=None):
     p.add_argument("--runs", default="runs/learn", help="where the runs go (one folder each)")
     p.add_argument("--results", default="results", help="where the table and curves go")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
+    p = sub.add_parser("sweep", help="flag sets x tasks x seeds: final and AUC returns per wall-clock minute")
+    p.add_argument("--sets", nargs="+", default=["defaults", "flat"], choices=sorted(SWEEP_SETS))
+    p.add_argument("--tasks", nargs="+", default=["walker_stand", "cartpole_balance"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--steps", type=int, default=30_000)
+    p.add_argument("--eval_every", type=int, default=10_000)
+    p.add_argument("--eval_episodes", type=int, default=3)
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one torch thread each when > 1)")
+    p.add_argument("--runs", default="runs/sweep", help="where the runs go (one folder each)")
+    p.add_argument("--table", default="", help="also write the table to this file")
+    p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--action_repeat", type=int, default=2)
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
-     "random": bench_random}[args.command](args)
+     "random": bench_random, "sweep": bench_sweep}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,19 @@ def consistency_loss(mean, std, u):  # Eq. 4
     # END ASSIGNMENT consistency_loss
 
 
+def per_pair_and_dim(loss, n_c, action_dim):
+    """An Eq. 3 or Eq. 4 sum -> its mean per (n, k) prompt pair and action dimension.
+
+    NOTE (not in the paper): Eq. 3-4 sum over N_c^2 prompt pairs and all D action dimensions, so at
+    weight 1 they grow with N_c^2 * D (336 terms on humanoid) while the normalised return -V^lambda / S
+    stays of order 1. Measured on walker_stand with the literal sums: L_div was -17.6 against a
+    return term of about 1, and it drove the policy's entropy from 4.7 to 0.25 (a smaller std makes
+    every KL larger). Divided by N_c^2 * D, each term is a mean of per-dimension KLs, whatever the
+    task's action size. `--div_cst_norm sum` keeps the literal sums (the ablation).
+    """
+    return loss / (n_c * n_c * action_dim)
+
+
 def lambda_return(reward, value, cont, gamma, lam):
     """TD(lambda) return of an imagined trajectory (DreamerV3), the V^lambda of Eq. 5.
 
@@ -172,9 +185,15 @@ class PreferencePolicy(nn.Module):
     def logits(self, feat):
         return self.net(feat) + self.prior_logits                      # [..., U]
 
-    def sample(self, feat, generator=None):
-        """-> (u over action dims [..., D], u over units [..., U], Bernoulli probabilities [..., U])."""
+    def sample(self, feat, generator=None, n=None):
+        """-> (u over action dims [..., D], u over units [..., U], Bernoulli probabilities [..., U]).
+
+        With n, draw n prompts per state: feat [N, F] -> [n, N, ...]. The n prompts share one
+        distribution pi_phi1(s), so the network runs once on the N states, not n times.
+        """
         logits = self.logits(feat)
+        if n is not None:
+            logits = logits.expand(n, *logits.shape)                  # [n, N, U]
         probs = torch.sigmoid(logits)
         if self.prompt == "gumbel_topk":
             u_units = gumbel_topk(logits, self.k, generator)
@@ -234,11 +253,11 @@ class Focus(nn.Module):
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
 
     # -- the pieces the planner uses too ---------------------------------------------------------
-    def prompt(self, feat, generator=None):
-        """u ~ pi_phi1(s), Eq. 2 (None when the preference policy is off)."""
+    def prompt(self, feat, generator=None, n=None):
+        """u ~ pi_phi1(s), Eq. 2 (None when the preference policy is off); n prompts per state if n is given."""
         if not self.use_prompt:
             return None, None, None
-        return self.preference.sample(feat, generator)
+        return self.preference.sample(feat, generator, n)
 
     def policy(self, feat, u):
         """(mean, std) of pi_phi2(a | s, u), Eq. 2."""
@@ -264,8 +283,8 @@ class Focus(nn.Module):
             # (`actor(sg(s))`). The return still reaches a_t through the dynamics s_{t+1} = f(s_t, a_t);
             # what is cut is the path s_t -> pi(s_t) -> a_t, which would let the actor change earlier
             # actions just to put the policy's *input* somewhere more convenient.
+            u, u_units, probs = self.prompt(feats[-1].detach(), generator, n=N_c)  # line 10: u [N_c, N, D]
             feat = feats[-1].detach().expand(N_c, *feats[-1].shape)    # [N_c, N, F]
-            u, u_units, probs = self.prompt(feat, generator)            # line 10: u [N_c, N, D]
             mean, std = self.policy(feat, u)                            # line 11: [N_c, N, D]
             action = sample_action(mean, std, generator)                # [N_c, N, D]
             if t == 0:                                                  # line 13: first step only
@@ -292,15 +311,8 @@ class Focus(nn.Module):
             traj["div"] = diversity_loss(first["mean"], first["std"], first["u"])   # Eq. 3
             traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4
             if self.cfg.div_cst_norm == "mean":
-                # NOTE (not in the paper): Eq. 3-4 are sums over N_c^2 prompt pairs and all D action
-                # dimensions, so at weight 1 they grow with N_c^2 * D (336 terms on humanoid) while the
-                # normalised return -V^lambda / S stays of order 1: measured on walker_stand, the
-                # literal L_div was -17.6 against a return term of about 1, and it drove the policy's
-                # entropy from 4.7 to 0.25. We divide both sums by N_c^2 * D (a mean per pair and
-                # dimension), which keeps their weight independent of the task's action size.
-                # `--div_cst_norm sum` restores the literal sums (the ablation).
-                traj["div"] = traj["div"] / (N_c * N_c * self.action_dim)
-                traj["cst"] = traj["cst"] / (N_c * N_c * self.action_dim)
+                traj["div"] = per_pair_and_dim(traj["div"], N_c, self.action_dim)
+                traj["cst"] = per_pair_and_dim(traj["cst"], N_c, self.action_dim)
         else:
             traj["div"] = traj["cst"] = torch.zeros((), device=start["deter"].device)
         traj["first"] = first

@@ -15,7 +15,7 @@ import math
 import pytest
 import torch
 
-from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk,
+from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk, per_pair_and_dim,
                    lambda_return, select_best, straight_through_bernoulli, take)
 from train import Config
 from world_model import WorldModel
@@ -728,3 +728,89 @@ def test_update_is_deterministic_under_a_generator():
     # and a different generator seed gives a different update
     wm, agent, post = make_models(cfg, seed=0)
     assert agent.update(wm, post, torch.Generator().manual_seed(8)) != m1[0]
+
+
+# ==============================================================================================
+# Fixes of the learning issue: sg(s) as policy input, L_div / L_cst per pair and dimension
+# ==============================================================================================
+
+def test_policy_inputs_are_detached_in_imagination():
+    # DreamerV3's actor(sg(s)): the imagined states carry the graph of the dynamics (the return is
+    # back-propagated through them), but neither policy sees that graph through its input.
+    cfg = small_cfg()
+    wm, agent, post = make_models(cfg)
+    seen = []
+    real_policy, real_prompt = agent.policy, agent.prompt
+    agent.policy = lambda feat, u: seen.append(("policy", feat.requires_grad)) or real_policy(feat, u)
+    agent.prompt = lambda feat, g=None, n=None: seen.append(("prompt", feat.requires_grad)) or real_prompt(feat, g, n)
+    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    assert traj["feat"][1:].requires_grad                               # the states do carry a graph
+    assert len(seen) == 2 * cfg.horizon
+    assert not any(grad for _, grad in seen), seen
+
+
+def test_return_reaches_earlier_actions_through_the_dynamics_only():
+    # s_2 = f(s_1, a_1), a_1 = pi(s_1), s_1 = f(s_0, a_0). With sg(s_1) as the policy's input, the
+    # actor's gradient of s_2 has no term d pi / d s_1 * d s_1 / d theta: it is the same gradient
+    # as with s_1 detached by hand before the policy call (without the fix, the two differ).
+    cfg = small_cfg(horizon=2, n_c=1, preference="off")
+    wm, agent, post = make_models(cfg)
+    start = flat_start(post)
+    grads = []
+    for cut in (False, True):
+        real_policy = agent.policy
+
+        def policy(feat, u, real_policy=real_policy, cut=cut):
+            return real_policy(feat.detach() if cut else feat, u)
+        agent.policy = policy
+        agent.actor.zero_grad(set_to_none=True)
+        traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
+        traj["feat"][2].sum().backward()
+        grads.append([p.grad.clone() for p in agent.actor.parameters()])
+        agent.policy = real_policy
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+
+
+def test_per_pair_and_dim_is_the_sum_divided_and_does_not_grow_with_action_dim():
+    g = torch.Generator().manual_seed(0)
+    N_c, B = 4, 3
+    means, stds = torch.rand(N_c, B, 1, generator=g) * 2 - 1, torch.rand(N_c, B, 1, generator=g) + 0.1
+    us = (torch.rand(N_c, B, 1, generator=g) < 0.5).float()
+    us[0], us[1] = 1.0, 0.0                                             # both kinds of pairs occur
+    per = {}
+    for D in (1, 6, 21):
+        mean, std, u = means.expand(N_c, B, D), stds.expand(N_c, B, D), us.expand(N_c, B, D)
+        div, cst = diversity_loss(mean, std, u), consistency_loss(mean, std, u)
+        per[D] = (per_pair_and_dim(div, N_c, D), per_pair_and_dim(cst, N_c, D), div, cst)
+        torch.testing.assert_close(per[D][0], div / (N_c * N_c * D))
+    for D in (6, 21):
+        torch.testing.assert_close(per[D][0], per[1][0])                # the mean does not grow with D
+        torch.testing.assert_close(per[D][1], per[1][1])
+        torch.testing.assert_close(per[D][2], D * per[1][2])            # the literal sum does
+    assert per[1][0] < 0 < per[1][1]
+
+
+def test_mean_normalised_terms_are_bounded_by_the_largest_per_dimension_kl():
+    # every KL term is bounded, since mean = tanh(.) in [-1, 1] and std in [0.1, 1]; the normalised
+    # losses are means of such terms times indicators in [0, 1]
+    g = torch.Generator().manual_seed(1)
+    N_c, B, D = 4, 64, 21
+    mean = torch.rand(N_c, B, D, generator=g) * 2 - 1
+    std = torch.rand(N_c, B, D, generator=g) * 0.9 + 0.1
+    u = (torch.rand(N_c, B, D, generator=g) < 0.5).float()
+    kl_max = math.log(1 / 0.1) + (1 + 4) / (2 * 0.1 ** 2) - 0.5
+    div = per_pair_and_dim(diversity_loss(mean, std, u), N_c, D)
+    cst = per_pair_and_dim(consistency_loss(mean, std, u), N_c, D)
+    assert -kl_max <= div.item() <= 0 <= cst.item() <= kl_max
+
+
+@pytest.mark.parametrize("norm", ["mean", "sum"])
+def test_imagination_uses_the_chosen_div_cst_normalisation(norm):
+    cfg = small_cfg(div_cst_norm=norm)
+    wm, agent, post = make_models(cfg)
+    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    f = traj["first"]
+    scale = cfg.n_c * cfg.n_c * ACTION_DIM if norm == "mean" else 1
+    torch.testing.assert_close(traj["div"], diversity_loss(f["mean"], f["std"], f["u"]) / scale)
+    torch.testing.assert_close(traj["cst"], consistency_loss(f["mean"], f["std"], f["u"]) / scale)

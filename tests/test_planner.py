@@ -437,3 +437,23 @@ def test_make_planner_rejects_unknown_name():
     cfg, wm, agent, _ = real_models()
     with pytest.raises(ValueError, match="bogus"):
         make_planner(dataclasses.replace(cfg, planner="bogus"), wm, agent)
+
+
+@pytest.mark.parametrize("temp,retnorm,scale", [(2.0, False, 1.0), (1.0, True, 4.0), (0.5, True, 3.0)])
+def test_smc_log_weights_divided_by_temperature_and_return_scale(temp, retnorm, scale):
+    # NOTE of planner.py: log w / (smc_temp * S) with S the actor's return scale when smc_retnorm is set
+    wm, agent, cfg = smc_toy(fixed_prompts, smc_temp=temp, smc_retnorm=retnorm)
+    agent.retnorm = type("RetNorm", (), {"scale": lambda self: torch.tensor(scale)})()
+    _, info = SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(0))
+    want = torch.tensor([toy_log_weight(u, cfg.plan_horizon) for u in PROMPTS.tolist()]) / (temp * scale)
+    torch.testing.assert_close(info["log_weights"], want, rtol=0, atol=2e-3)
+
+
+def test_smc_high_temperature_draws_particles_uniformly():
+    wm, agent, cfg = smc_toy(fixed_prompts, smc_temp=1e6)
+    plan, gen, M = SMCPlanner(wm, agent, cfg), torch.Generator().manual_seed(0), 1600
+    counts = [0] * len(PROMPTS)
+    for _ in range(M):
+        counts[int(plan.act(state0(D2), gen)[1]["index"])] += 1
+    p = 1 / len(PROMPTS)
+    assert all(abs(c / M - p) < 4 * math.sqrt(p * (1 - p) / M) for c in counts), counts

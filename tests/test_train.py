@@ -4,6 +4,7 @@ The runs are tiny (small networks, 100-frame episodes, a few hundred frames) so 
 about a minute on two cores; they exercise exactly the code path of the real `--config tiny` run.
 """
 import json
+import math
 import os
 import signal
 import subprocess
@@ -53,11 +54,16 @@ def test_run_writes_every_output(finished_run):
     trained = [r for r in rows if "wm_loss" in r]
     assert trained, "no update was logged"
     for key in ("step", "env_steps", "wall_s", "fps", "wm_loss", "wm_recon", "actor_loss", "critic_loss",
-                "L_div", "L_cst", "prompt_density", "ms_wm_update", "ms_ac_update", "updates_per_s"):
+                "L_div", "L_cst", "prompt_density", "ms_wm_update", "ms_ac_update", "updates_per_s",
+                "action_std", "imag_value", "return_scale", "imag_return"):
         assert key in trained[-1], key
+    # value calibration from the episodes the agent acted in (not the random prefill)
+    acted = [r for r in rows if "calib_value" in r]
+    assert acted and all(math.isfinite(r["calib_value"]) and r["calib_return"] >= 0 for r in acted)
     assert any("eval_return_mean" in r and "eval_return_std" in r for r in rows)
     assert (d / "checkpoint.pt").is_file() and not (d / "checkpoint.pt.tmp").exists()
-    for name in ("learning_curve", "losses", "preferences_top8", "preferences_all", "preferences_time"):
+    for name in ("learning_curve", "losses", "value_calibration", "policy", "preferences_top8",
+                 "preferences_all", "preferences_time"):
         img = cv2.imread(str(d / "plots" / f"{name}.png"))
         assert img is not None and img.shape[0] >= 50 and img.shape[1] >= 200, name
         assert (img < 250).mean() > 0.01, f"{name}.png is blank"
@@ -219,3 +225,21 @@ def test_bad_input_exits_2_before_creating_anything(tmp_path, flags, message):
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert not logdir.exists()
+
+
+def test_value_calibration_is_the_discounted_return_from_each_acted_state():
+    """EpisodeRecorder.calibration against a literal double loop: G_t = sum_k gamma^k r_{t+1+k}."""
+    g = torch.Generator().manual_seed(0)
+    rec = train.EpisodeRecorder(torch.zeros(3), 2)
+    T, gamma, rewards, values = 12, 0.9, [], []
+    for t in range(T):
+        r, v = torch.rand((), generator=g).item(), torch.randn((), generator=g).item()
+        rec.add(torch.zeros(3), torch.zeros(2), r, 0.0 if t == T - 1 else 1.0, v)
+        rewards.append(r)
+        values.append(v)
+    out = rec.calibration(gamma, first=5)
+    want = [sum(gamma ** k * rewards[t + k] for k in range(T - t)) for t in range(5)]
+    assert out["calib_return"] == pytest.approx(sum(want) / 5)
+    assert out["calib_value"] == pytest.approx(sum(values[:5]) / 5)
+    # an episode of random actions (no values) has no calibration
+    assert train.EpisodeRecorder(torch.zeros(3), 2).calibration(gamma) is None
