@@ -90,8 +90,38 @@ def fake_replay(obs_shape, action_dim, episodes=2, length=500):
     return replay
 
 
+# The fixed-size case of `bench.py throughput`: it does not move when the presets change, so that
+# figures measured at different commits can be compared.
+FIXED = dict(deter=128, hidden=128, stoch_groups=8, stoch_classes=8, mlp_layers=1, batch_size=16,
+             batch_length=32, imag_starts=0, n_c=4, horizon=15, obs="state")
+
+
+def bench_fixed(args, out):
+    """ms per world-model and actor-critic update, FOCUS and flat, and ms per SMC acting step."""
+    print(f"fixed size: deter 128, hidden 128, 8x8 latents, B x T 16 x 32, all 512 starts, H 15, "
+          f"humanoid 67 obs / 21 action dims; device {args.device}, torch threads {torch.get_num_threads()}")
+    print(f"{'variant':>8} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'ms act (smc)':>13}")
+    for variant, changes in (("focus", {}), ("flat", {"preference": "off", "n_c": 1})):
+        cfg = Config(**{**FIXED, **changes, "device": args.device})
+        torch.manual_seed(0)
+        wm, agent = build(cfg, (67,), 21, args.device)
+        replay = fake_replay((67,), 21)
+        gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator(device=args.device).manual_seed(0)}
+        ms = [update(cfg, wm, agent, replay, gens, torch.device(args.device)) for _ in range(args.updates + 1)][1:]
+        wm_ms = statistics.median(m["ms_wm_update"] for m in ms)
+        ac_ms = statistics.median(m["ms_ac_update"] for m in ms)
+        from train import Acting
+        acting = Acting(wm, make_planner(cfg, wm, agent), 21, torch.device(args.device))
+        obs, gen = torch.randn(67), torch.Generator(device=args.device).manual_seed(0)
+        act_ms = median_ms(lambda: acting(obs, gen), 50)
+        print(f"{variant:>8} {cfg.n_c:>4} {wm_ms:8.1f} {ac_ms:8.1f} {act_ms:13.2f}")
+        out.update({f"fixed_{variant}_ms_wm_update": round(wm_ms, 2), f"fixed_{variant}_ms_ac_update": round(ac_ms, 2),
+                    f"fixed_{variant}_ms_smc_act": round(act_ms, 3)})
+
+
 def bench_throughput(args):
     out = {}
+    bench_fixed(args, out)
     print(f"device {args.device}, torch threads {torch.get_num_threads()}")
     print(f"{'size':>6} {'obs':>7} {'B x T':>7} {'starts':>7} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'updates/s':>10}")
     for name in args.sizes:

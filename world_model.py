@@ -270,14 +270,15 @@ class RSSM(nn.Module):
         logits = self._dist(self.prior_net(deter))
         return {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
 
-    def obs_step(self, state, prev_action, embed, is_first, generator=None):
+    def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True):
         """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior of s_t). Shapes [B, ...].
 
-        The prior is returned as {deter, logits} only: the loss needs its distribution, not a sample.
+        The prior is returned as {deter, logits} only: the loss needs its distribution, not a sample
+        (None with with_prior=False: `observe` computes the priors of all steps at once).
         """
         state, prev_action = self._reset(state, prev_action, is_first)
         deter = self._deter_step(state, prev_action)
-        prior = {"deter": deter, "logits": self._dist(self.prior_net(deter))}
+        prior = {"deter": deter, "logits": self._dist(self.prior_net(deter))} if with_prior else None
         logits = self._dist(self.post_net(torch.cat([deter, embed], -1)))
         post = {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
         return post, prior
@@ -289,13 +290,15 @@ class RSSM(nn.Module):
         """
         B, T = embed.shape[:2]
         state = self.initial(B) if state is None else state
-        posts, priors = [], []
+        posts = []
         for t in range(T):
-            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], generator)
+            state, _ = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], generator, with_prior=False)
             posts.append(state)
-            priors.append(prior)
-        stack = lambda seq: {k: torch.stack([s[k] for s in seq], 1) for k in seq[0]}  # [B, T, ...]
-        return stack(posts), stack(priors)
+        post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}    # [B, T, ...]
+        # The prior p(z_t | h_t) depends on h_t alone, so it needs no loop: one batched call on all
+        # B*T deterministic states is the same computation as T calls inside the loop, only faster.
+        prior = {"deter": post["deter"], "logits": self._dist(self.prior_net(post["deter"]))}
+        return post, prior
 
 
 # ----------------------------------------------------------------------------------------------

@@ -487,6 +487,20 @@ def test_rssm_shapes():
     assert torch.equal(post["deter"], prior["deter"])
 
 
+def test_observe_batched_prior_equals_the_prior_of_each_obs_step():
+    # observe() computes p(z_t | h_t) for all steps after the loop; a step-by-step obs_step loop
+    # under the same generator must give the same posteriors and priors
+    rssm = small_rssm(3, 5)
+    embed, action, is_first = _observe_inputs(B=3, T=6, embed_dim=8, action_dim=2)
+    post, prior = rssm.observe(embed, action, is_first, generator=torch.Generator().manual_seed(0))
+    g, state = torch.Generator().manual_seed(0), rssm.initial(3)
+    for t in range(6):
+        state, step_prior = rssm.obs_step(state, action[:, t], embed[:, t], is_first[:, t], g)
+        for k in ("deter", "stoch", "logits"):
+            torch.testing.assert_close(post[k][:, t], state[k])
+        torch.testing.assert_close(prior["logits"][:, t], step_prior["logits"])
+
+
 def test_layernorm_gru_shape_and_update_bias():
     gru = LayerNormGRU(inp=6, deter=10)
     x, h = torch.randn(4, 6), torch.rand(4, 10) * 2 - 1
