@@ -186,10 +186,10 @@ def run_dir(args, task, variant, seed):
 
 
 def bench_learn(args):
-    import subprocess
     from pathlib import Path
     from train import read_metrics
     import plots
+    cmds = []
     for task in args.tasks:
         for variant in args.variants:
             for seed in args.seeds:
@@ -204,8 +204,8 @@ def bench_learn(args):
                        [sys.executable, "train.py", "--task", task, "--seed", str(seed), "--steps", str(args.steps),
                         "--logdir", str(d), "--eval_every", str(args.eval_every), "--eval_episodes",
                         str(args.eval_episodes), *VARIANTS[variant]])
-                print("$", " ".join(cmd), flush=True)
-                subprocess.run(cmd, check=True)
+                cmds.append((cmd, str(d) + ".log"))
+    run_parallel(cmds, args.jobs)
 
     # ---- collect: final evaluation per run, mean +- std over seeds, one curve per variant ----
     out = Path(args.results)
@@ -382,6 +382,7 @@ def main(argv=None):
     p.add_argument("--runs", default="runs/learn", help="where the runs go (one folder each)")
     p.add_argument("--results", default="results", help="where the table and curves go")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time (one torch thread each when > 1)")
     p = sub.add_parser("sweep", help="flag sets x tasks x seeds: final and AUC returns per wall-clock minute")
     p.add_argument("--sets", nargs="+", default=["defaults", "flat"], choices=sorted(SWEEP_SETS))
     p.add_argument("--tasks", nargs="+", default=["walker_stand", "cartpole_balance"])

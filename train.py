@@ -39,7 +39,13 @@ import torch
 # =============================================================================================
 # 1. Config
 # =============================================================================================
-# Defaults are the `tiny` preset: humanoid on two CPU cores in minutes (DESIGN.md, section 11).
+# Defaults are the `tiny` preset: humanoid on two CPU cores in minutes.
+# NOTE (not in the paper): its learning rates (3e-4 world model and critic, 1e-4 actor) and gamma = 0.99
+# differ from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more updates;
+# the tiny preset makes about 3,000 in 50K frames. With DreamerV3's values the mean imagined return
+# (the critic's target) was still 4-5 after 50K frames on walker_stand and cartpole_balance
+# (results/run_logs from commit 5d3265c), far below the discounted returns obtained there. gamma = 0.99
+# is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap (results/README.md).
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
 # "8M frames"; with action_repeat=2 the agent makes half as many decisions.
 
@@ -72,7 +78,7 @@ class Config:
     stoch_classes: int = field(default=8, metadata={"help": "K: classes per categorical group"})
     mlp_layers: int = field(default=1, metadata={"help": "hidden layers of the MLPs (encoder, decoder, heads, actor, critic)"})
     cnn_depth: int = field(default=16, metadata={"help": "channels of the first CNN stage (doubled per stage; obs=pixels)"})
-    wm_lr: float = field(default=1e-4, metadata={"help": "world-model Adam learning rate"})
+    wm_lr: float = field(default=3e-4, metadata={"help": "world-model Adam learning rate (paper preset: DreamerV3's 1e-4)"})
     wm_eps: float = field(default=1e-8, metadata={"help": "world-model Adam epsilon"})
     wm_clip: float = field(default=1000.0, metadata={"help": "world-model gradient-norm clip"})
     free_nats: float = field(default=1.0, metadata={"help": "free bits: KL clipped below at this many nats (Eq. 8)"})
@@ -83,15 +89,15 @@ class Config:
     # ---- behaviour (Sections 3.2-3.3) ----
     imag_starts: int = field(default=128, metadata={"help": "posterior states of the B*T batch that start imagination (0 = all)"})
     horizon: int = field(default=15, metadata={"help": "H: imagination horizon"})
-    gamma: float = field(default=1 - 1 / 333, metadata={"help": "discount factor"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor (paper preset: DreamerV3's 1 - 1/333)"})
     lam: float = field(default=0.95, metadata={"help": "lambda of the lambda-returns"})
     eta: float = field(default=3e-4, metadata={"help": "eta: entropy weight in the actor loss (Eq. 5)"})
     n_c: int = field(default=4, metadata={"help": "N_c: candidate prompts/actions per imagination step (forced to 1 with preference=off)"})
     div_scale: float = field(default=1.0, metadata={"help": "weight of the diversity loss L_div (Eq. 3)"})
     cst_scale: float = field(default=1.0, metadata={"help": "weight of the consistency loss L_cst (Eq. 4)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
-    actor_lr: float = field(default=3e-5, metadata={"help": "actor (preference + interaction policy) Adam learning rate"})
-    critic_lr: float = field(default=3e-5, metadata={"help": "critic Adam learning rate"})
+    actor_lr: float = field(default=1e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
+    critic_lr: float = field(default=3e-4, metadata={"help": "critic Adam learning rate (paper preset: 3e-5)"})
     ac_eps: float = field(default=1e-5, metadata={"help": "actor and critic Adam epsilon"})
     ac_clip: float = field(default=100.0, metadata={"help": "actor and critic gradient-norm clip"})
     slow_critic_rate: float = field(default=0.02, metadata={"help": "EMA rate of the slow critic copy"})
@@ -127,6 +133,8 @@ PRESETS = {
     # 2-layer MLPs, CNN depth 32) and the paper's budget on Humanoid (8M frames, 10 eval episodes).
     "paper": dict(
         steps=8_000_000, prefill=5_000, obs="pixels",
+        # DreamerV3's rates and discount (tuned for 10^4-10^6 updates; the tiny preset makes ~3,000)
+        wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5, gamma=1 - 1 / 333,
         # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
         # a policy step is 2 frames, so 256 replayed steps per frame.
         train_ratio=256.0,
