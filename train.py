@@ -26,6 +26,7 @@ import dataclasses
 import difflib
 import json
 import math
+import pickle
 import re
 import statistics
 import sys
@@ -588,7 +589,9 @@ def load_checkpoint(path, wm, agent, replay, generators):
     try:
         # onto the CPU first: the replay stays there, and load_state_dict copies the weights (and the
         # optimisers their state) onto the device of the parameters
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        # weights_only=True: the file may hold tensors, numbers, strings, lists and dicts only. A
+        # checkpoint is code otherwise (pickle can call anything on load), and checkpoints get shared.
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
         wm.load_state_dict(ckpt["wm"])
         wm.opt.load_state_dict(ckpt["wm_opt"])
         agent.load_state_dict(ckpt["agent"])
@@ -601,6 +604,10 @@ def load_checkpoint(path, wm, agent, replay, generators):
         if "cuda_rng" in ckpt and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
         return ckpt["counters"]
+    except pickle.UnpicklingError as e:   # what weights_only refuses: a pickled callable or class
+        raise RuntimeError(f"checkpoint {path} cannot be loaded: it holds objects other than tensors, numbers, "
+                           f"strings, lists and dicts, and loading those could run code; refused "
+                           f"({str(e).splitlines()[0]})") from None
     except Exception as e:   # truncated file, wrong sizes, another project's file ...
         raise RuntimeError(f"checkpoint {path} cannot be loaded ({type(e).__name__}: {e})") from None
 

@@ -38,7 +38,9 @@ def test_defaults_are_tiny_preset():
     assert args.resume is None and args.eval is None
     # a few tiny values the brief fixes
     assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 32.0, 128, 4, 64)
-    assert cfg.gamma == pytest.approx(1 - 1 / 333)
+    # the tiny preset's rates and discount (NOTE in train.py), not DreamerV3's
+    assert (cfg.wm_lr, cfg.actor_lr, cfg.critic_lr, cfg.gamma) == (3e-4, 1e-4, 3e-4, 0.99)
+    assert (cfg.div_cst_norm, cfg.smc_temp, cfg.smc_retnorm) == ("mean", 1.0, False)
 
 
 def test_paper_preset():
@@ -46,8 +48,9 @@ def test_paper_preset():
     expected = dict(steps=8_000_000, prefill=5_000, obs="pixels", train_ratio=256.0, batch_size=16,
                     batch_length=64, deter=512, hidden=512, stoch_groups=32, stoch_classes=32, mlp_layers=2,
                     cnn_depth=32, imag_starts=0, replay_capacity=1_000_000, eval_every=100_000,
-                    eval_episodes=10, log_every=10_000)
+                    eval_episodes=10, log_every=10_000, wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5)
     assert {k: getattr(cfg, k) for k in expected} == expected
+    assert cfg.gamma == pytest.approx(1 - 1 / 333)                     # DreamerV3's discount
     assert set(PRESETS["paper"]) <= {f.name for f in dataclasses.fields(Config)}
     assert cfg.n_c == Config().n_c  # fields the preset does not name keep the defaults
 
@@ -75,7 +78,8 @@ def test_bad_bool_exits_2(capsys):
 def test_every_field_is_a_flag(tmp_path):
     """Give every Config field a non-default value on the command line; each must land in the Config."""
     strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
-                   preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi")
+                   preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
+                   div_cst_norm="sum")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:

@@ -115,6 +115,34 @@ def test_corrupt_checkpoint_is_a_clear_error(finished_run, tmp_path, capsys):
         assert "cannot be loaded" in capsys.readouterr().err
 
 
+class _RunsCode:
+    """Unpickling this calls os.system: what a malicious checkpoint would do."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_checkpoint_with_a_pickled_callable_is_refused(finished_run, tmp_path, capsys):
+    import shutil
+    d = tmp_path / "evil"
+    shutil.copytree(finished_run, d)
+    marker = tmp_path / "code_ran"
+    ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
+    ckpt["counters"]["payload"] = _RunsCode(marker)
+    torch.save(ckpt, d / "checkpoint.pt")
+    for argv in (["--resume", str(d)], ["--eval", str(d)]):
+        with pytest.raises(SystemExit) as exit_info:
+            train.main(argv)
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert "refused" in err and "could run code" in err
+    assert not marker.exists(), "loading the checkpoint ran its code"
+    assert len(metrics(d)) == len(metrics(finished_run))              # nothing ran, nothing was written
+
+
 def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
     d = tmp_path / "interrupted"
     # output goes to a file, not a pipe: a full pipe would block the child on a busy machine
