@@ -1,4 +1,4 @@
-"""Benchmarks that print their figures (DESIGN.md section 11). Never run by the test suite.
+"""Benchmarks that print their figures. Never run by the test suite.
 
     python bench.py planning      # latency per planning call: smc, cem, mppi, policy; horizons 1..16 (Fig. 12)
     python bench.py throughput    # ms per world-model / actor-critic update (tiny and paper sizes), env frames/s

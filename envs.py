@@ -1,6 +1,6 @@
 """DeepMind Control Suite tasks behind a tiny tensor API.
 
-What this file is for (DESIGN.md section 7): the FOCUS paper evaluates on DeepMind Control (DMC)
+What this file is for: the FOCUS paper evaluates on DeepMind Control (DMC)
 tasks such as humanoid walk and dog trot (Section 4). Everything else in this codebase speaks torch
 tensors, while dm_control speaks NumPy arrays and `dm_env.TimeStep`s. This file is the border between
 the two: arrays come in from dm_control and leave as tensors (`torch.as_tensor`), actions come in

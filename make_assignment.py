@@ -1,4 +1,4 @@
-"""Make a student copy of this project with some equations blanked out (the course kit, DESIGN.md section 9).
+"""Make a student copy of this project with some equations blanked out (the course kit).
 
 How an instructor uses it:
 

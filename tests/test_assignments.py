@@ -1,4 +1,4 @@
-"""Tests for the course kit, make_assignment.py (DESIGN.md section 9).
+"""Tests for the course kit, make_assignment.py.
 
 For every assignment: a student copy with it blanked must FAIL its own tests (`pytest -m NAME`, the
 command a student runs) with NotImplementedError, and the solution in this repository must PASS them.

@@ -69,7 +69,7 @@ def consistency_literal(mean, std, u):
 
 def pairwise_literal_torch(mean, std, u, kind):
     """Eq. 3 or Eq. 4 as scalar torch loops, for autograd: I(u=1) read as u, I(u=0) as 1 - u,
-    and the second distribution of every KL detached (sg), as DESIGN.md section 9 says."""
+    and the second distribution of every KL detached (sg), as the docstring of diversity_loss says."""
     N_c, B, D = mean.shape
     total = torch.zeros(())
     for b in range(B):
@@ -185,7 +185,7 @@ def test_diversity_loss_all_selected_or_none_selected_is_zero():
 @pytest.mark.parametrize("hard", [True, False])
 def test_diversity_loss_gradients_match_literal(hard):
     mean, std, u = random_inputs(7)
-    if not hard:   # a soft u in (0, 1): the indicator read as u (DESIGN.md section 9)
+    if not hard:   # a soft u in (0, 1): the indicator read as u (see diversity_loss)
         u = torch.rand(u.shape, generator=torch.Generator().manual_seed(8))
         want = pairwise_literal_torch(mean, std, u, "div").item()
         assert diversity_loss(mean, std, u).item() == pytest.approx(want, rel=1e-5, abs=1e-6)

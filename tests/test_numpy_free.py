@@ -1,4 +1,4 @@
-"""The project never imports NumPy (DESIGN.md section 1): dm_control's arrays become tensors in envs.py.
+"""The project never imports NumPy: dm_control's arrays become tensors in envs.py.
 
 The check parses every project .py file with `ast` (so comments and strings that merely mention
 numpy do not count) and reports each offending import as file:line.

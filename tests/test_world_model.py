@@ -577,7 +577,7 @@ def test_world_model_loss_structure_and_eq8_sum():
     assert math.isclose(m["wm_pred"], m["wm_recon"] + m["wm_reward_nll"] + m["wm_cont_nll"], rel_tol=1e-5)
     assert math.isclose(m["wm_dyn"], m["wm_rep"], rel_tol=1e-6) and m["wm_dyn"] >= cfg.free_nats
 
-    # the state encoder sees symlog(obs) (DESIGN.md section 4)
+    # the state encoder sees symlog(obs), as in DreamerV3
     with torch.no_grad():
         squashed = torch.tensor([[[symlog_literal(v) for v in step] for step in seq]
                                  for seq in batch["obs"].tolist()])
