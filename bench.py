@@ -259,8 +259,16 @@ def bench_learn(args):
 # Named flag sets on top of the current defaults. `python bench.py sweep --sets NAME ...` reruns any of
 # them; the table in results/sweep.md names the commit and the flags of every row.
 SWEEP_SETS = {
-    "defaults": [],
-    "flat": ["--preference", "off"],
+    "defaults": [],                                                   # FOCUS
+    "flat": ["--preference", "off"],                                  # DreamerV3's flat actor
+    # DreamerV3's 2023 rates and discount (the tiny preset's defaults before the learning issue)
+    "flat_dreamerv3_rates": ["--preference", "off", "--wm_lr", "1e-4", "--actor_lr", "3e-5", "--critic_lr", "3e-5",
+                             "--gamma", "0.996996996996997"],
+    # one change each on top of the flat defaults
+    "flat_slowreg01": ["--preference", "off", "--slow_critic_scale", "0.1"],
+    "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
+    "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
+    "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
 }
 
 
