@@ -6,6 +6,8 @@
             prompts that did not select them
     Eq. 4   L_cst: actions on dimensions that neither prompt selects should agree
     Eq. 5   actor  = L_div + L_cst - V^lambda - eta * H(a | s, sg(u)),   critic = 1/2 (v - sg(V^lambda))^2
+            (we train the critic as DreamerV3 does: a two-hot cross-entropy against sg(V^lambda) plus a
+            slow-critic regulariser, see Focus.update)
 
 Imagination (Algorithm 1 lines 8-16): from posterior states of a replay batch, H steps; at each step
 N_c prompts, N_c actions and N_c next states in one batched call, and the candidate whose next state
@@ -90,6 +92,17 @@ def lambda_return(reward, value, cont, gamma, lam):
         out.append(R)
     return torch.stack(out[::-1])                                      # [H, B]
     # END ASSIGNMENT lambda_return
+
+
+def imagination_weights(cont, gamma):
+    """w_t = prod_{j<t} gamma * c_j: how much imagined step t counts in the actor and critic losses.
+
+    NOTE (not in the paper): Eq. 5 weighs every step t equally. DreamerV3 and dreamerv3-torch weigh
+    step t by the discount and by the predicted chance that the imagined episode is still going at t;
+    we do the same (the weights are constants: no gradient flows into them). cont [H, N] -> [H, N].
+    """
+    disc = (gamma * cont).detach()
+    return torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
 
 
 def select_best(values):
@@ -339,13 +352,20 @@ class Focus(nn.Module):
             # bonus shapes the policy at each state and does not push on earlier actions or prompts.
             _, std = self.policy(traj["feat"][:-1].detach(), traj["u"])        # [H, N, D]
             entropy = normal_entropy(std)                                      # [H, N]
-        # continue-weighting: step t counts only if the imagined episode has not ended before it
-        weight = torch.cumprod(torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]), 0).detach()
+        weight = imagination_weights(traj["cont"], cfg.gamma)                  # [H, N]
         self.retnorm.update(ret)
         S = self.retnorm.scale()
+        # NOTE (not in the paper): the return divided by S = max(1, P95 - P5) of the returns (DreamerV3's
+        # return normalisation), so that the entropy weight eta and the L_div / L_cst weights mean
+        # the same on every task whatever its reward scale. Eq. 5 uses V^lambda as it is.
+        adv = ret / S
+        if cfg.actor_baseline:
+            # NOTE (not in the paper): DreamerV3 and dreamerv3-torch subtract the critic's value of the
+            # state itself (normalised the same way) from the return in the backprop actor loss
+            adv = adv - traj["value"][:-1] / S
         # NOTE (not in the paper): Eq. 5 sums over t; we average over t and N (DreamerV3), so the
         # first-step L_div / L_cst enter once, each with its config weight.
-        actor_loss = ((weight * (-ret / S - cfg.eta * entropy)).mean()
+        actor_loss = ((weight * (-adv - cfg.eta * entropy)).mean()
                       + cfg.div_scale * traj["div"] + cfg.cst_scale * traj["cst"])
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -354,6 +374,11 @@ class Focus(nn.Module):
         self.actor_opt.step()
 
         # ---- critic: two-hot cross-entropy against sg(V^lambda) + slow-critic regulariser ---------
+        # NOTE (not in the paper): Eq. 5 writes the critic loss as 1/2 (v - sg(V^lambda))^2. We use
+        # DreamerV3's form of it: v is a categorical over 255 symlog bins trained by cross-entropy
+        # against the two-hot code of sg(V^lambda) (robust to the return's scale), plus the same
+        # cross-entropy against a slow EMA copy of the critic (weight --slow_critic_scale), which
+        # keeps the critic from chasing its own bootstrapped targets.
         feat = traj["feat"][:-1].detach()                                      # [H, N, F]
         target = ret.detach()
         logp = self.critic.logits(feat).log_softmax(-1)                        # [H, N, 255]

@@ -15,8 +15,8 @@ import math
 import pytest
 import torch
 
-from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk, per_pair_and_dim,
-                   lambda_return, select_best, straight_through_bernoulli, take)
+from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk, imagination_weights,
+                   lambda_return, per_pair_and_dim, select_best, straight_through_bernoulli, take)
 from train import Config
 from world_model import WorldModel
 
@@ -814,3 +814,37 @@ def test_imagination_uses_the_chosen_div_cst_normalisation(norm):
     scale = cfg.n_c * cfg.n_c * ACTION_DIM if norm == "mean" else 1
     torch.testing.assert_close(traj["div"], diversity_loss(f["mean"], f["std"], f["u"]) / scale)
     torch.testing.assert_close(traj["cst"], consistency_loss(f["mean"], f["std"], f["u"]) / scale)
+
+
+def test_imagination_weights_are_the_discounted_survival_probabilities():
+    g = torch.Generator().manual_seed(0)
+    H, N, gamma = 6, 5, 0.9
+    cont = torch.rand(H, N, generator=g).requires_grad_(True)
+    w = imagination_weights(cont, gamma)
+    for t in range(H):
+        for n in range(N):
+            want = 1.0
+            for j in range(t):
+                want *= gamma * cont[j, n].item()
+            assert w[t, n].item() == pytest.approx(want, rel=1e-5)
+    assert not w.requires_grad                                            # constants in the losses
+
+
+@pytest.mark.parametrize("baseline", [False, True])
+def test_actor_loss_with_and_without_the_critic_baseline(baseline):
+    # with eta = 0 and no L_div / L_cst the actor loss is mean_t,n w_t * -(V^lambda_t - [v(s_t)]) / S:
+    # recompute it from the trajectory the update imagined
+    cfg = small_cfg(actor_baseline=baseline, eta=0.0, div_scale=0.0, cst_scale=0.0)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    seen = {}
+    real_imagine = agent.imagine
+    agent.imagine = lambda wm_, start, gen=None: seen.setdefault("traj", real_imagine(wm_, start, gen))
+    metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
+    traj = seen["traj"]
+    ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam).detach()
+    S = agent.retnorm.scale()                                            # the S the update used
+    adv = ret / S - (traj["value"][:-1].detach() / S if baseline else 0.0)
+    want = (imagination_weights(traj["cont"], cfg.gamma) * -adv).mean().item()
+    assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
+    assert (traj["value"][1:-1] != 0).any()                              # the baseline is not zero here
