@@ -269,6 +269,7 @@ SWEEP_SETS = {
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
+    "flat_baseline": ["--preference", "off", "--actor_baseline", "true"],
 }
 
 
