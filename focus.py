@@ -303,10 +303,8 @@ class Focus(nn.Module):
             if t == 0:                                                  # line 13: first step only
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
             stds.append(std.detach().mean())
-            # line 12: N_c next states from one batched prior step
-            rep = {k: v.expand(N_c, *v.shape).flatten(0, 1) for k, v in state.items()}  # [N_c*N, ...]
-            nxt = wm.rssm.imagine_step(rep, action.flatten(0, 1), generator)
-            nxt = {k: v.unflatten(0, (N_c, -1)) for k, v in nxt.items()}              # [N_c, N, ...]
+            # line 12: N_c next states from one batched prior step (state [N] shared by the N_c actions)
+            nxt = wm.rssm.imagine_step(state, action, generator)        # [N_c, N, ...]
             v_next = self.value(wm.rssm.feat(nxt))                      # [N_c, N]
             best = select_best(v_next)                                  # line 14: [N]
             state = {k: take(v, best) for k, v in nxt.items()}          # [N, ...]

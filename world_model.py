@@ -204,7 +204,11 @@ class LayerNormGRU(nn.Module):
         self.norm = nn.LayerNorm(3 * deter)
 
     def forward(self, x, h):
-        reset, cand, update = self.norm(self.linear(torch.cat([x, h], -1))).chunk(3, -1)
+        # One linear layer on [x, h], written as W_x x + W_h h: the same numbers, but when N_c imagined
+        # candidates share one h (x [N_c, N, .], h [N, .]), W_h h is computed once and broadcast.
+        w_x, w_h = self.linear.weight.split([x.shape[-1], h.shape[-1]], -1)
+        gates = x @ w_x.T + h @ w_h.T                                     # [..., 3 * deter]
+        reset, cand, update = self.norm(gates).chunk(3, -1)
         reset = torch.sigmoid(reset)
         cand = torch.tanh(reset * cand)
         update = torch.sigmoid(update - 1)     # -1: start by mostly keeping the old state
@@ -260,12 +264,18 @@ class RSSM(nn.Module):
         return state, pick(torch.zeros_like(prev_action), prev_action)
 
     def _deter_step(self, state, action):
-        """The sequence model alone: h_t = f(h_{t-1}, z_{t-1}, a_{t-1})."""
-        x = self.img_in(torch.cat([state["stoch"].flatten(-2), action], -1))
+        """The sequence model alone: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}).
+
+        action may carry extra leading dims ([N_c, N, A] for a state [N, ...]): the state is then
+        shared by all N_c actions, and h_t comes out [N_c, N, D].
+        """
+        stoch = state["stoch"].flatten(-2).expand(*action.shape[:-1], -1)
+        x = self.img_in(torch.cat([stoch, action], -1))
         return self.core(x, state["deter"])
 
     def imagine_step(self, state, action, generator=None):
-        """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...]."""
+        """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...];
+        with action [N_c, N, A], N_c next states of each state: [N_c, N, ...]."""
         deter = self._deter_step(state, action)
         logits = self._dist(self.prior_net(deter))
         return {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}

@@ -688,9 +688,11 @@ def test_learns_a_toy_latent_problem():
     wm = WorldModel((OBS_DIM,), D, cfg)
     agent = Focus(wm.rssm.feat_dim, D, UNITS, cfg)
 
-    def imagine_step(state, action, generator=None):
-        deter = torch.cat([action, torch.zeros(action.shape[0], cfg.deter - D)], -1)   # h' = [a, 0...]
-        return {"deter": deter, "stoch": state["stoch"], "logits": state["logits"]}
+    def imagine_step(state, action, generator=None):   # action [N_c, N, D] for a state [N, ...]
+        lead = action.shape[:-1]
+        deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)             # h' = [a, 0...]
+        return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
+                "logits": state["logits"].expand(*lead, -1, -1)}
     wm.rssm.imagine_step = imagine_step
     wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
     wm.cont_prob = lambda feat: torch.ones(feat.shape[:-1])
@@ -848,3 +850,45 @@ def test_actor_loss_with_and_without_the_critic_baseline(baseline):
     want = (imagination_weights(traj["cont"], cfg.gamma) * -adv).mean().item()
     assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
     assert (traj["value"][1:-1] != 0).any()                              # the baseline is not zero here
+
+
+def test_imagining_n_c_actions_from_one_shared_state_equals_repeating_the_state():
+    # imagine_step(state [N], action [N_c, N]) broadcasts the shared state (W_h h computed once in the
+    # GRU); it must give what the same step gives on the state repeated N_c times, sample for sample
+    cfg = small_cfg()
+    wm, agent, post = make_models(cfg)
+    state = flat_start(post)
+    N, N_c = state["deter"].shape[0], 4
+    action = torch.rand(N_c, N, ACTION_DIM, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    shared = wm.rssm.imagine_step(state, action, torch.Generator().manual_seed(2))
+    rep = {k: v.expand(N_c, *v.shape).flatten(0, 1) for k, v in state.items()}
+    flat = wm.rssm.imagine_step(rep, action.flatten(0, 1), torch.Generator().manual_seed(2))
+    for k in ("deter", "stoch", "logits"):
+        assert shared[k].shape == (N_c, *state[k].shape)
+        torch.testing.assert_close(shared[k], flat[k].unflatten(0, (N_c, N)), rtol=1e-5, atol=1e-5)
+
+
+def test_first_update_imagines_what_commit_55544c0_imagined():
+    """The speed work in imagination (pi_phi1 run once for its N_c prompts, the shared state broadcast
+    against N_c actions) changes no number: the forward quantities of one seeded update equal those
+    recorded with commit 55544c0 (the learning fixes since then change gradients and loss weights,
+    not these), with the literal Eq. 3-4 sums."""
+    cfg = small_cfg(wm_lr=1e-4, gamma=0.99, div_cst_norm="sum")
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
+    g = torch.Generator().manual_seed(0)
+    B, T = 4, 8
+    batch = dict(obs=torch.randn(B, T, 5, generator=g), action=torch.rand(B, T, 3, generator=g) * 2 - 1,
+                 reward=torch.randn(B, T, generator=g), is_first=torch.zeros(B, T, dtype=torch.bool),
+                 cont=torch.ones(B, T))
+    batch["is_first"][:, 0] = True
+    with torch.no_grad():
+        wm.reward.net[-1].weight.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(3))
+        agent.critic.net[-1].weight.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(4))
+    post, _ = wm.update(batch)
+    m = agent.update(wm, post, torch.Generator().manual_seed(5))
+    recorded = dict(imag_return=0.3345763683319092, imag_reward=0.16192501783370972, L_div=-0.16235843300819397,
+                    L_cst=0.06421881169080734, policy_entropy=3.9924533367156982, value_error=0.23647823929786682)
+    for k, v in recorded.items():
+        assert m[k] == pytest.approx(v, rel=1e-5), k

@@ -737,3 +737,26 @@ def test_world_model_deterministic_under_seed():
     assert a[0] == a[1]          # update's loss is loss() on the same parameters and RNG
     assert a[2] != a[1]          # and the step changed the parameters
     assert build_and_eval(5, 1)[0] != a[0]   # the build seed matters
+
+
+def test_two_updates_give_the_losses_of_commit_55544c0():
+    """The speed work (priors batched after the filter loop, the GRU's W_h h split) changes no number:
+    two seeded updates give the losses that commit 55544c0 gave (recorded there), to float tolerance."""
+    cfg = small_cfg(wm_lr=1e-4)
+    torch.manual_seed(0)
+    wm = WorldModel((5,), 3, cfg)
+    g = torch.Generator().manual_seed(0)
+    B, T = 4, 8
+    batch = dict(obs=torch.randn(B, T, 5, generator=g), action=torch.rand(B, T, 3, generator=g) * 2 - 1,
+                 reward=torch.randn(B, T, generator=g), is_first=torch.zeros(B, T, dtype=torch.bool),
+                 cont=torch.ones(B, T))
+    batch["is_first"][:, 0] = True
+    batch["is_first"][1, 3] = True
+    recorded = [dict(wm_loss=9.378705978393555, wm_recon=2.536409378051758, wm_reward_nll=5.541263580322266,
+                     wm_kl=0.42507150769233704),
+                dict(wm_loss=9.367294311523438, wm_recon=2.5351927280426025, wm_reward_nll=5.539680480957031,
+                     wm_kl=0.36452752351760864)]
+    for want in recorded:
+        _, m = wm.update(batch)
+        for k, v in want.items():
+            assert m[k] == pytest.approx(v, rel=1e-5), k
