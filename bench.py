@@ -22,7 +22,9 @@ import torch
 import envs
 from focus import Focus
 from planner import make_planner
-from train import EVAL_SEED_OFFSET, PRESETS, Config, Replay, update
+from config import PRESETS, Config
+from replay import Replay
+from train import EVAL_SEED_OFFSET, update
 from world_model import WorldModel
 
 

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 import train
-from train import PRESETS, Config, load_config, parse_args, parse_prior_logits, save_config
+from config import PRESETS, Config, load_config, parse_prior_logits, save_config
+from train import parse_args
 
 REPO = Path(__file__).resolve().parents[1]
 

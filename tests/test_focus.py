@@ -17,7 +17,7 @@ import torch
 
 from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk, imagination_weights,
                    lambda_return, per_pair_and_dim, select_best, straight_through_bernoulli, take)
-from train import Config
+from config import Config
 from world_model import WorldModel
 
 OBS_DIM, ACTION_DIM = 5, 3

@@ -17,7 +17,7 @@ import torch
 import planner
 from focus import Focus
 from planner import CEMPlanner, MPPIPlanner, PolicyPlanner, SMCPlanner, make_planner, smc_log_weights
-from train import Config
+from config import Config
 from world_model import WorldModel
 
 

@@ -1,11 +1,11 @@
-"""Tests for train.Replay: episode checks, FIFO eviction, uniform window sampling, checkpointing."""
+"""Tests for replay.Replay: episode checks, FIFO eviction, uniform window sampling, checkpointing."""
 
 import io
 
 import pytest
 import torch
 
-from train import Replay
+from replay import Replay
 
 A = 3  # action dims of the fake episodes
 

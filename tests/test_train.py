@@ -17,6 +17,8 @@ import pytest
 import torch
 
 import train
+from config import load_config
+from replay import Replay
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,7 +49,7 @@ def finished_run(tmp_path_factory):
 
 def test_run_writes_every_output(finished_run):
     d = finished_run
-    cfg = train.load_config(d / "config.json")
+    cfg = load_config(d / "config.json")
     assert cfg.steps == 400 and cfg.task == "cartpole_balance" and cfg.logdir == str(d)
     rows = metrics(d)
     assert rows[-1]["env_steps"] == 400
@@ -100,7 +102,7 @@ def test_resume_continues_with_the_replay_intact(tmp_path):
         assert all(torch.equal(old[k], new[k]) for k in old)              # the old episodes are kept as they were
     steps = [r["env_steps"] for r in metrics(d)]
     assert steps == sorted(steps) and steps[-1] == 500
-    assert train.load_config(d / "config.json").steps == 500
+    assert load_config(d / "config.json").steps == 500
 
 
 def test_corrupt_checkpoint_is_a_clear_error(finished_run, tmp_path, capsys):
@@ -164,11 +166,11 @@ def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
     err = log.read()
     assert proc.returncode == 130, err
     assert "--resume" in err
-    cfg = train.load_config(d / "config.json")
+    cfg = load_config(d / "config.json")
     import envs
     env = envs.make_env(cfg.task, **train.env_options(cfg))
     wm, agent, _ = train.build(cfg, env)
-    replay = train.Replay(cfg.replay_capacity)
+    replay = Replay(cfg.replay_capacity)
     counters = train.load_checkpoint(d / "checkpoint.pt", wm, agent, replay,
                                      {"cpu": torch.Generator(), "model": torch.Generator()})
     # the checkpoint holds whole episodes only, and the counters match them

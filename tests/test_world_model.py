@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 import envs
-from train import Config
+from config import Config
 from world_model import (RSSM, LayerNormGRU, TwoHotHead, WorldModel, kl_losses, symexp, symlog,
                          twohot)
 

@@ -1,0 +1,332 @@
+"""The run's configuration: one dataclass whose every field is a CLI flag, the presets, and validation.
+
+    Config        every hyperparameter and budget of a run, with one line of help each
+    PRESETS       `tiny` (two CPU cores, minutes; the dataclass defaults) and `paper` (DreamerV3 sizes, GPU)
+    parse_args    command line -> Config (preset < flags; --resume/--eval DIR read DIR/config.json)
+    validate      every problem of a Config at once, before anything is created
+    save_config / load_config   config.json
+
+This file is the floor below train.py: it imports nothing of the project, so that bench.py, the tests
+and a reader can use it without the training code. What it cannot know itself (which task names exist)
+train.py hands in as `check_task`.
+"""
+
+import argparse
+import dataclasses
+import json
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+# =============================================================================================
+# Config and presets
+# =============================================================================================
+# Defaults are the `tiny` preset: humanoid on two CPU cores in minutes.
+# NOTE (not in the paper): its learning rates (3e-4 world model and critic, 1e-4 actor) and gamma = 0.99
+# differ from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more updates;
+# the tiny preset makes about 3,000 in 50K frames. With DreamerV3's values the mean imagined return
+# (the critic's target) was still 4-5 after 50K frames on walker_stand and cartpole_balance
+# (results/run_logs from commit 5d3265c), far below the discounted returns obtained there. gamma = 0.99
+# is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap (results/README.md).
+# Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
+# "8M frames"; with action_repeat=2 the agent makes half as many decisions.
+
+@dataclass
+class Config:
+    # ---- run ----
+    task: str = field(default="humanoid_walk", metadata={"help": "DMC task as domain_task, e.g. humanoid_walk, dog_trot"})
+    obs: str = field(default="state", metadata={"help": "observation type: state (vector) | pixels (3xHxW uint8)"})
+    action_repeat: int = field(default=2, metadata={"help": "env frames per agent decision (the action is repeated)"})
+    size: int = field(default=64, metadata={"help": "pixel observation height = width (obs=pixels)"})
+    units: str = field(default="action", metadata={"help": "control-unit grouping: action (one unit per action dim) | joint"})
+    seed: int = field(default=0, metadata={"help": "random seed for torch and the environment"})
+    device: str = field(default="cpu", metadata={"help": "torch device: cpu | cuda | cuda:N"})
+    logdir: str = field(default="", metadata={"help": "output directory; empty = runs/<task>/<YYYYmmdd-HHMMSS>"})
+    steps: int = field(default=20_000, metadata={"help": "total budget in env frames (simulator control steps), prefill included"})
+    prefill: int = field(default=2_500, metadata={"help": "env frames of random-action episodes collected before training"})
+    train_ratio: float = field(default=32.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
+    eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
+    eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
+    log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
+    checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})
+    episode_frames: int = field(default=0, metadata={"help": "truncate episodes after this many env frames (0 = the task's limit: 1000 in DMC, 50-200 in MyoSuite)"})
+    replay_capacity: int = field(default=1_000_000, metadata={"help": "replay size in stored steps; oldest whole episodes are evicted (FIFO)"})
+    # ---- world model (DreamerV3, Appendix A) ----
+    batch_size: int = field(default=16, metadata={"help": "B: replay windows per world-model update"})
+    batch_length: int = field(default=32, metadata={"help": "T: time steps per replay window"})
+    deter: int = field(default=128, metadata={"help": "size of the deterministic GRU state h"})
+    hidden: int = field(default=128, metadata={"help": "width of every MLP hidden layer"})
+    stoch_groups: int = field(default=8, metadata={"help": "G: categorical groups of the stochastic state z"})
+    stoch_classes: int = field(default=8, metadata={"help": "K: classes per categorical group"})
+    mlp_layers: int = field(default=1, metadata={"help": "hidden layers of the MLPs (encoder, decoder, heads, actor, critic)"})
+    cnn_depth: int = field(default=16, metadata={"help": "channels of the first CNN stage (doubled per stage; obs=pixels)"})
+    wm_lr: float = field(default=3e-4, metadata={"help": "world-model Adam learning rate (paper preset: DreamerV3's 1e-4)"})
+    wm_eps: float = field(default=1e-8, metadata={"help": "world-model Adam epsilon"})
+    wm_clip: float = field(default=1000.0, metadata={"help": "world-model gradient-norm clip"})
+    free_nats: float = field(default=1.0, metadata={"help": "free bits: KL clipped below at this many nats (Eq. 8)"})
+    pred_scale: float = field(default=1.0, metadata={"help": "weight of the prediction loss (Eq. 8)"})
+    dyn_scale: float = field(default=0.5, metadata={"help": "weight of the dynamics KL loss (Eq. 8)"})
+    rep_scale: float = field(default=0.1, metadata={"help": "weight of the representation KL loss (Eq. 8)"})
+    unimix: float = field(default=0.01, metadata={"help": "uniform mixture on every categorical (0.01 in DreamerV3)"})
+    # ---- behaviour (Sections 3.2-3.3) ----
+    imag_starts: int = field(default=128, metadata={"help": "posterior states of the B*T batch that start imagination (0 = all)"})
+    horizon: int = field(default=15, metadata={"help": "H: imagination horizon"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor (paper preset: DreamerV3's 1 - 1/333)"})
+    lam: float = field(default=0.95, metadata={"help": "lambda of the lambda-returns"})
+    eta: float = field(default=3e-4, metadata={"help": "eta: entropy weight in the actor loss (Eq. 5)"})
+    n_c: int = field(default=4, metadata={"help": "N_c: candidate prompts/actions per imagination step (forced to 1 with preference=off)"})
+    div_scale: float = field(default=1.0, metadata={"help": "weight of the diversity loss L_div (Eq. 3)"})
+    cst_scale: float = field(default=1.0, metadata={"help": "weight of the consistency loss L_cst (Eq. 4)"})
+    div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
+    actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
+    actor_lr: float = field(default=1e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
+    critic_lr: float = field(default=3e-4, metadata={"help": "critic Adam learning rate (paper preset: 3e-5)"})
+    ac_eps: float = field(default=1e-5, metadata={"help": "actor and critic Adam epsilon"})
+    ac_clip: float = field(default=100.0, metadata={"help": "actor and critic gradient-norm clip"})
+    slow_critic_rate: float = field(default=0.02, metadata={"help": "EMA rate of the slow critic copy"})
+    slow_critic_scale: float = field(default=1.0, metadata={"help": "weight of the slow-critic regulariser"})
+    retnorm_decay: float = field(default=0.99, metadata={"help": "EMA decay of the return percentiles P5, P95"})
+    preference: str = field(default="on", metadata={"help": "on: FOCUS hierarchical policy | off: flat DreamerV3 actor"})
+    prompt: str = field(default="bernoulli", metadata={"help": "prompt sampler: bernoulli | gumbel_topk (Appendix C.7)"})
+    topk_frac: float = field(default=0.1, metadata={"help": "fraction of control units selected by gumbel_topk"})
+    prior_logits: str = field(default="", metadata={"help": "prior added to preference logits per unit name, e.g. right_hip_y=2,left_hip_y=2"})
+    # ---- planner (Section 3.4) ----
+    planner: str = field(default="smc", metadata={"help": "action selection: smc (Eq. 6) | cem | mppi | policy (no planning)"})
+    n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
+    plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
+    smc_temp: float = field(default=1.0, metadata={"help": "SMC: particles are drawn from softmax(log w / (smc_temp * scale)); 1 = Eq. 6"})
+    smc_retnorm: bool = field(default=False, metadata={"help": "SMC: scale = the actor's return scale S (else 1, Eq. 6 as printed)"})
+    smc_loglik: bool = field(default=False, metadata={"help": "add the policy log-likelihood to the SMC weights"})
+    smc_resample: bool = field(default=False, metadata={"help": "resample SMC particles at every planning step"})
+    cem_iters: int = field(default=6, metadata={"help": "CEM refit iterations"})
+    cem_samples: int = field(default=512, metadata={"help": "CEM action sequences per iteration"})
+    cem_elites: int = field(default=64, metadata={"help": "CEM elites used to refit the Gaussian"})
+    mppi_iters: int = field(default=6, metadata={"help": "MPPI iterations (TD-MPC2 default 6)"})
+    mppi_samples: int = field(default=512, metadata={"help": "MPPI Gaussian action sequences per iteration"})
+    mppi_policy_samples: int = field(default=24, metadata={"help": "MPPI action sequences from the policy"})
+    mppi_elites: int = field(default=64, metadata={"help": "MPPI elites"})
+    mppi_temperature: float = field(default=0.5, metadata={"help": "MPPI softmax temperature over elite values"})
+    mppi_horizon: int = field(default=3, metadata={"help": "MPPI planning horizon (TD-MPC2 default 3)"})
+
+
+# Presets are overrides of the dataclass defaults above.
+PRESETS = {
+    "tiny": {},
+    # `paper` = DreamerV3 "small"-ish DMC model sizes (deter 512, hidden 512, 32x32 latents,
+    # 2-layer MLPs, CNN depth 32) and the paper's budget on Humanoid (8M frames, 10 eval episodes).
+    "paper": dict(
+        steps=8_000_000, prefill=5_000, obs="pixels",
+        # DreamerV3's rates and discount (tuned for 10^4-10^6 updates; the tiny preset makes ~3,000)
+        wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5, gamma=1 - 1 / 333,
+        # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
+        # a policy step is 2 frames, so 256 replayed steps per frame.
+        train_ratio=256.0,
+        batch_size=16, batch_length=64,
+        deter=512, hidden=512, stoch_groups=32, stoch_classes=32, mlp_layers=2, cnn_depth=32,
+        imag_starts=0, replay_capacity=1_000_000,
+        eval_every=100_000, eval_episodes=10, log_every=10_000,
+    ),
+}
+
+
+# =============================================================================================
+# CLI: parse, validate, save, load
+# =============================================================================================
+
+CHOICES = {
+    "obs": ("state", "pixels"),
+    "units": ("action", "joint"),
+    "preference": ("on", "off"),
+    "prompt": ("bernoulli", "gumbel_topk"),
+    "planner": ("smc", "cem", "mppi", "policy"),
+    "div_cst_norm": ("mean", "sum"),
+}
+
+
+def parse_bool(s: str) -> bool:
+    """'true/false/1/0/yes/no' (any case) -> bool; argparse turns the error into exit code 2."""
+    table = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+    if s.lower() not in table:
+        raise argparse.ArgumentTypeError(f"expected true/false/1/0/yes/no, got {s!r}")
+    return table[s.lower()]
+
+
+def parse_prior_logits(s: str) -> dict[str, float]:
+    """'right_hip_y=2,left_hip_y=-1.5' -> {'right_hip_y': 2.0, 'left_hip_y': -1.5}; '' -> {}.
+
+    Names are checked against the environment's control units later, when the env exists.
+    """
+    out = {}
+    if not s.strip():
+        return out
+    for item in s.split(","):
+        name, sep, value = item.partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or not name or not re.fullmatch(r"[A-Za-z0-9_.:-]+", name):
+            raise ValueError(f"bad prior_logits item {item!r}: expected name=float, e.g. right_hip_y=2")
+        try:
+            x = float(value)
+        except ValueError:
+            raise ValueError(f"bad prior_logits value in {item!r}: {value!r} is not a number") from None
+        if x != x or abs(x) == float("inf"):
+            raise ValueError(f"bad prior_logits value in {item!r}: must be finite")
+        if name in out:
+            raise ValueError(f"prior_logits names {name!r} twice")
+        out[name] = x
+    return out
+
+
+def validate(cfg: Config, check_task=None) -> None:
+    """Raise ValueError listing EVERY problem of `cfg`, so that a run fails before creating anything.
+
+    check_task(name) -> an error message, or None for a known task (train.task_error asks envs.py).
+    """
+    c, errors = cfg, []
+
+    def need(ok: bool, msg: str):
+        if not ok:
+            errors.append(msg)
+
+    for name, options in CHOICES.items():
+        need(getattr(c, name) in options, f"--{name} must be one of {'|'.join(options)} (got {getattr(c, name)!r})")
+
+    # Device: cpu, cuda or cuda:N, and CUDA must actually be there.
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", c.device):
+        errors.append(f"--device must be cpu, cuda or cuda:N (got {c.device!r})")
+    elif c.device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            errors.append(f"--device {c.device}: CUDA is not available on this machine (use --device cpu)")
+        elif ":" in c.device and int(c.device.split(":")[1]) >= torch.cuda.device_count():
+            errors.append(f"--device {c.device}: only {torch.cuda.device_count()} CUDA device(s) here")
+
+    # Sizes and counts that must be >= 1 (or >= 0).
+    for name in ("steps", "action_repeat", "size", "eval_every", "log_every", "batch_size", "batch_length",
+                 "deter", "hidden", "stoch_groups", "stoch_classes", "mlp_layers", "cnn_depth", "horizon",
+                 "n_c", "n_p", "plan_horizon", "cem_iters", "cem_samples", "cem_elites", "mppi_iters",
+                 "mppi_samples", "mppi_elites", "mppi_horizon"):
+        need(getattr(c, name) >= 1, f"--{name} must be >= 1 (got {getattr(c, name)})")
+    for name in ("prefill", "eval_episodes", "episode_frames", "imag_starts", "mppi_policy_samples", "train_ratio", "free_nats",
+                 "pred_scale", "dyn_scale", "rep_scale", "eta", "div_scale", "cst_scale", "slow_critic_scale"):
+        need(getattr(c, name) >= 0, f"--{name} must be >= 0 (got {getattr(c, name)})")
+    for name in ("checkpoint_every_s", "smc_temp", "wm_lr", "wm_eps", "wm_clip", "actor_lr", "critic_lr", "ac_eps", "ac_clip",
+                 "mppi_temperature"):
+        need(getattr(c, name) > 0, f"--{name} must be > 0 (got {getattr(c, name)})")
+
+    # Ranges and relations between fields.
+    need(0 < c.gamma <= 1, f"--gamma must be in (0, 1] (got {c.gamma})")
+    need(0 <= c.lam <= 1, f"--lam must be in [0, 1] (got {c.lam})")
+    need(0 < c.topk_frac <= 1, f"--topk_frac must be in (0, 1] (got {c.topk_frac})")
+    need(0 <= c.unimix < 1, f"--unimix must be in [0, 1) (got {c.unimix})")
+    need(0 < c.slow_critic_rate <= 1, f"--slow_critic_rate must be in (0, 1] (got {c.slow_critic_rate})")
+    need(0 <= c.retnorm_decay < 1, f"--retnorm_decay must be in [0, 1) (got {c.retnorm_decay})")
+    need(c.prefill <= c.steps, f"--prefill ({c.prefill}) must be <= --steps ({c.steps}): prefill is part of the budget")
+    need(c.replay_capacity >= c.batch_length,
+         f"--replay_capacity ({c.replay_capacity}) must be >= --batch_length ({c.batch_length})")
+    need(c.imag_starts <= c.batch_size * c.batch_length,
+         f"--imag_starts ({c.imag_starts}) must be <= batch_size*batch_length ({c.batch_size * c.batch_length}), or 0 = all")
+    need(c.cem_elites <= c.cem_samples, f"--cem_elites ({c.cem_elites}) must be <= --cem_samples ({c.cem_samples})")
+    # MPPI's mppi_samples include the mppi_policy_samples seeded by the policy (TD-MPC2: 512 of which 24)
+    need(c.mppi_policy_samples < c.mppi_samples,
+         f"--mppi_policy_samples ({c.mppi_policy_samples}) must be < --mppi_samples ({c.mppi_samples}), which include them")
+    need(c.mppi_elites <= c.mppi_samples, f"--mppi_elites ({c.mppi_elites}) must be <= --mppi_samples ({c.mppi_samples})")
+    try:
+        parse_prior_logits(c.prior_logits)
+    except ValueError as e:
+        errors.append(f"--prior_logits {c.prior_logits!r}: {e}")
+
+    # Task: config.py knows no task names; the caller's check_task(name) -> error message or None does.
+    if check_task is not None:
+        problem = check_task(c.task)
+        if problem:
+            errors.append(problem)
+
+    if errors:
+        raise ValueError("invalid config:\n  " + "\n  ".join(errors))
+
+
+def default_logdir(task: str) -> str:
+    return str(Path("runs") / task / time.strftime("%Y%m%d-%H%M%S"))
+
+
+def parse_args(argv=None, check_task=None) -> tuple[Config, argparse.Namespace]:
+    """Command line -> (Config, namespace with .resume and .eval).
+
+    Precedence: dataclass defaults < preset (--config) < explicit flags.
+    With --resume DIR or --eval DIR the saved DIR/config.json takes the place of the preset,
+    so a run continues (or is evaluated) with the sizes it was trained with.
+    Any problem is reported through parser.error (exit code 2) before anything is created.
+    """
+    parser = argparse.ArgumentParser(description="FOCUS on the DeepMind Control Suite (Algorithm 1).")
+    parser.add_argument("--config", choices=sorted(PRESETS), default=None, help="preset (default: tiny)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its checkpoint.pt")
+    mode.add_argument("--eval", metavar="DIR", default=None, help="only evaluate the checkpoint in DIR")
+    for f in dataclasses.fields(Config):
+        kind = {bool: parse_bool, int: int, float: float, str: str}[f.type]
+        # default=None marks "not given", so that an explicit flag can override the preset.
+        parser.add_argument(f"--{f.name}", type=kind, default=None, metavar=f.type.__name__.upper(),
+                            help=f"{f.metadata['help']} (tiny: {f.default!r})".replace("%", "%%"))
+    args = parser.parse_args(argv)
+
+    explicit = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
+    run_dir = args.resume or args.eval
+    if run_dir is not None:
+        if args.config is not None:
+            parser.error("--config cannot be combined with --resume/--eval: the run's config.json is used")
+        path = Path(run_dir) / "config.json"
+        if not path.is_file():
+            parser.error(f"{path} does not exist: is {run_dir!r} a run directory?")
+        try:
+            base = dataclasses.asdict(load_config(path))
+        except ValueError as e:
+            parser.error(str(e))
+        base["logdir"] = str(run_dir)  # the run keeps writing into its own directory
+    else:
+        base = dataclasses.asdict(Config(**PRESETS[args.config or "tiny"]))
+    cfg = Config(**{**base, **explicit})
+    # A short budget (e.g. `--steps 2000` for a smoke run) would be nothing but the preset's 2,500
+    # random prefill frames: unless --prefill is given, prefill is capped at half the budget.
+    if run_dir is None and "prefill" not in explicit and cfg.prefill > cfg.steps // 2:
+        print(f"note: --steps {cfg.steps} is short: prefill capped at {cfg.steps // 2} frames "
+              f"(half the budget; pass --prefill to choose)", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, prefill=cfg.steps // 2)
+
+    try:
+        validate(cfg, check_task)
+    except ValueError as e:
+        parser.error(str(e))
+
+    # With --preference off the actor is DreamerV3's flat actor: there are no prompts to
+    # choose between, so there is exactly one candidate per imagination step.
+    if cfg.preference == "off" and cfg.n_c != 1:
+        if "n_c" in explicit:
+            print(f"note: --preference off uses n_c=1 (ignoring --n_c {cfg.n_c})", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, n_c=1)
+    if not cfg.logdir:
+        cfg = dataclasses.replace(cfg, logdir=default_logdir(cfg.task))
+    return cfg, args
+
+
+def save_config(cfg: Config, path) -> None:
+    Path(path).write_text(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True) + "\n")
+
+
+def load_config(path) -> Config:
+    """config.json -> Config. Unknown keys or wrong types raise ValueError; missing keys keep defaults."""
+    d = json.loads(Path(path).read_text())
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    types = {f.name: f.type for f in dataclasses.fields(Config)}
+    unknown = sorted(set(d) - set(types))
+    if unknown:
+        raise ValueError(f"{path}: unknown config keys {unknown}")
+    for k, v in d.items():
+        if types[k] is float and type(v) is int:
+            d[k] = float(v)  # JSON writes 2.0 as 2.0, but a hand-edited file may say 2
+        elif type(d[k]) is not types[k]:
+            raise ValueError(f"{path}: {k} should be {types[k].__name__}, got {v!r}")
+    return Config(**d)
