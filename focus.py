@@ -1,4 +1,4 @@
-"""FOCUS behaviour learning: the paper's contribution (Sections 3.2-3.3, Eq. 2-5, Algorithm 1 lines 8-16).
+"""FOCUS behaviour learning: the paper's contribution (Sections 3.2-3.3, Eq. 2-5, Algorithm 1 lines 8-16: imagination 8-15, update 16).
 
     Eq. 2   preference policy   u ~ pi_phi1(s)        d independent Bernoullis, one per control unit
             interaction policy  a ~ pi_phi2(s, u)     a Normal per action dimension
@@ -9,7 +9,7 @@
             (we train the critic as DreamerV3 does: a two-hot cross-entropy against sg(V^lambda) plus a
             slow-critic regulariser, see Focus.update)
 
-Imagination (Algorithm 1 lines 8-16): from posterior states of a replay batch, H steps; at each step
+Imagination (Algorithm 1 lines 8-15): from posterior states of a replay batch, H steps; at each step
 N_c prompts, N_c actions and N_c next states in one batched call, and the candidate whose next state
 has the highest value becomes the trajectory's next state. Eq. 3-4 are computed at the first step only.
 
@@ -121,7 +121,11 @@ def take(x, index):
 
 
 def straight_through_bernoulli(probs, generator=None):
-    """u ~ Bernoulli(probs) in value, with the gradient of probs: u + p - sg(p) (Section 3.3)."""
+    """u ~ Bernoulli(probs) in value, with the gradient of probs: u + p - sg(p) (Section 3.3).
+
+    NOTE (not in the paper): Section 3.3 says the gradient is not stopped at u but not how it passes
+    a Bernoulli sample; the straight-through estimator is our choice (the value stays exactly 0 or 1).
+    """
     # BEGIN ASSIGNMENT straight_through
     hard = (torch.rand(probs.shape, generator=generator, device=probs.device) < probs).to(probs.dtype)
     return hard + (probs - probs.detach())   # brackets: the value stays exactly 0 or 1
@@ -196,6 +200,8 @@ class PreferencePolicy(nn.Module):
         self.k = math.ceil(cfg.topk_frac * U)
 
     def logits(self, feat):
+        # NOTE (not in the paper): prior knowledge on which units matter (the paper's abstract) enters as
+        # a fixed logit added per unit (--prior_logits name=value); zero by default.
         return self.net(feat) + self.prior_logits                      # [..., U]
 
     def sample(self, feat, generator=None, n=None):
@@ -224,6 +230,8 @@ class InteractionPolicy(nn.Module):
         self.net = mlp(feat_dim + (action_dim if use_prompt else 0), cfg.hidden, cfg.mlp_layers, 2 * action_dim)
 
     def forward(self, feat, u=None):
+        # NOTE (not in the paper): the paper does not give the Normal's parameterisation; we use
+        # DreamerV3's: mean = tanh(.), std = 0.9 * sigmoid(. + 2) + 0.1 (in [0.1, 1], ~0.9 at start).
         x = torch.cat([feat, u], -1) if self.use_prompt else feat
         mean, std = self.net(x).chunk(2, -1)
         return torch.tanh(mean), (1.0 - 0.1) * torch.sigmoid(std + 2.0) + 0.1
@@ -334,6 +342,9 @@ class Focus(nn.Module):
     def update(self, wm, post, generator=None):
         """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...]."""
         cfg = self.cfg
+        # NOTE (not in the paper): Algorithm 1 line 8 draws a fresh observation o_1 from the buffer; we
+        # start from the posterior states of the world-model batch just trained on (DreamerV3), which
+        # saves a second pass of the encoder and the filter.
         start = {k: v.detach().flatten(0, 1) for k, v in post.items()}  # [B*T, ...]
         if 0 < cfg.imag_starts < start["deter"].shape[0]:
             # NOTE (not in the paper): the tiny preset imagines from a random subset of the B*T states.

@@ -61,7 +61,7 @@ def parse_args(argv=None):
 
 
 # =============================================================================================
-# 4. Acting in the environment (Algorithm 1, lines 19-35)
+# 4. Acting in the environment (Algorithm 1, lines 18-35)
 # =============================================================================================
 
 class Acting:
@@ -292,13 +292,13 @@ def build(cfg, env):
 
 
 def update(cfg, wm, agent, replay, generators, device):
-    """Algorithm 1 lines 3-16, once: a world-model step (Eq. 8) then an actor-critic step (Eq. 5)."""
+    """One pass of Algorithm 1 lines 4-16: a world-model step (Eq. 8), then an actor-critic step (Eq. 5)."""
     batch = replay.sample(cfg.batch_size, cfg.batch_length, generators["cpu"])
     batch = {k: v.to(device) for k, v in batch.items()}
     t0 = time.perf_counter()
     post, metrics = wm.update(batch)                                   # lines 5-6
     t1 = time.perf_counter()
-    metrics.update(agent.update(wm, post, generators["model"]))        # lines 8-16
+    metrics.update(agent.update(wm, post, generators["model"]))        # lines 7-16
     t2 = time.perf_counter()
     for k, v in metrics.items():
         if isinstance(v, float) and not math.isfinite(v):
@@ -406,6 +406,10 @@ def train(cfg, resume=False):
             bar.update(cfg.action_repeat)
 
             # ---- lines 3-17: train_ratio replayed steps per env frame ----
+            # NOTE (not in the paper): Algorithm 1 alternates C updates (lines 3-17) with one whole
+            # episode (lines 19-34). We interleave them as DreamerV3 does: after every env step, as many
+            # updates as the train ratio has made due, so that one knob sets the updates per frame and
+            # the policy that collects is never more than one step behind.
             # (windows may cross episodes, but the buffer must hold at least one window of T rows)
             if counters["env_steps"] > cfg.prefill and len(replay) >= cfg.batch_length:
                 counters["updates_due"] += cfg.action_repeat * cfg.train_ratio / (cfg.batch_size * cfg.batch_length)

@@ -330,6 +330,8 @@ class WorldModel(nn.Module):
         F_ = self.rssm.feat_dim
         self.decoder = (ConvDecoder(F_, cfg.cnn_depth) if self.pixels
                         else mlp(F_, cfg.hidden, cfg.mlp_layers, obs_shape[0]))
+        # NOTE (not in the paper): Eq. 7 lists a reward and a continue predictor; we give each its own
+        # MLP, as DreamerV3 does (the paper does not say whether they share layers).
         self.reward = TwoHotHead(F_, cfg.hidden, cfg.mlp_layers)       # r(h_t, z_t)
         self.cont = mlp(F_, cfg.hidden, cfg.mlp_layers, 1)             # c(h_t, z_t), Bernoulli logit
         self.cfg = cfg
