@@ -19,6 +19,7 @@ the return through the learned dynamics (continuous actions), and the optimiser 
 """
 import copy
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -182,6 +183,13 @@ class frozen:
 # The networks: pi_phi1, pi_phi2, v_psi
 # ----------------------------------------------------------------------------------------------
 
+class Prompt(NamedTuple):
+    """A sampled preference prompt u ~ pi_phi1(s) (Eq. 2), in the three forms its users need."""
+    u: torch.Tensor          # [..., D] over action dimensions: the interaction policy's input
+    u_units: torch.Tensor    # [..., U] over control units: what was selected (plots, L_div / L_cst metrics)
+    probs: torch.Tensor      # [..., U] the Bernoulli probabilities pi_phi1(s)
+
+
 class PreferencePolicy(nn.Module):
     """pi_phi1(s): one Bernoulli logit per control unit (Eq. 2), plus optional prior logits."""
 
@@ -205,7 +213,7 @@ class PreferencePolicy(nn.Module):
         return self.net(feat) + self.prior_logits                      # [..., U]
 
     def sample(self, feat, generator=None, n=None):
-        """-> (u over action dims [..., D], u over units [..., U], Bernoulli probabilities [..., U]).
+        """-> Prompt(u over action dims [..., D], u over units [..., U], Bernoulli probabilities [..., U]).
 
         With n, draw n prompts per state: feat [N, F] -> [n, N, ...]. The n prompts share one
         distribution pi_phi1(s), so the network runs once on the N states, not n times.
@@ -218,7 +226,7 @@ class PreferencePolicy(nn.Module):
             u_units = gumbel_topk(logits, self.k, generator)
         else:
             u_units = straight_through_bernoulli(probs, generator)
-        return u_units @ self.unit_to_dim, u_units, probs             # [..., U] @ [U, D] -> [..., D]
+        return Prompt(u_units @ self.unit_to_dim, u_units, probs)     # [..., U] @ [U, D] -> [..., D]
 
 
 class InteractionPolicy(nn.Module):
@@ -277,7 +285,7 @@ class Focus(nn.Module):
     def prompt(self, feat, generator=None, n=None):
         """u ~ pi_phi1(s), Eq. 2 (None when the preference policy is off); n prompts per state if n is given."""
         if not self.use_prompt:
-            return None, None, None
+            return Prompt(None, None, None)
         return self.preference.sample(feat, generator, n)
 
     def policy(self, feat, u):

@@ -77,8 +77,10 @@ class SMCPlanner:
             s = wm.rssm.imagine_step(s, a, generator)               # line 27: s' ~ p(s' | s, a)
             feat = wm.rssm.feat(s)
             reward, next_value = wm.reward.mean(feat), agent.value(feat)
-            # lines 28-29: log w += A = r + gamma v(s') - v(s), Eq. 6 one step at a time
-            log_w = log_w + smc_log_weights(reward[None], torch.stack([value, next_value]), cfg.gamma)
+            # lines 28-29: log w += A = r + gamma v(s') - v(s): Eq. 6 over a horizon of one step
+            step_rewards = reward[None]                              # [1, N_p]: r_h
+            step_values = torch.stack([value, next_value])           # [2, N_p]: v(s_h), v(s_{h+1})
+            log_w = log_w + smc_log_weights(step_rewards, step_values, cfg.gamma)
             if cfg.smc_loglik:   # option: the control-as-inference term the paper leaves out (Sec. 4.5)
                 log_w = log_w + _normal_log_prob(a, mean, std)
             value = next_value

@@ -17,7 +17,7 @@ the small helpers that other files need (`mlp`, `symlog`, `twohot`, `TwoHotHead`
 A latent state is a dict of tensors with the same leading shape [...]:
     deter  [..., D]       h_t, the GRU state
     stoch  [..., G, K]    z_t, G one-hot categoricals of K classes (straight-through samples)
-    logits [..., G, K]    log-probabilities of z_t's distribution (after unimix)
+    logprobs [..., G, K]  log-probabilities of z_t's distribution (after unimix)
 """
 import math
 
@@ -252,7 +252,7 @@ class RSSM(nn.Module):
         deter = torch.tanh(self.h0).expand(batch, self.deter)
         logits = self._dist(self.prior_net(deter))
         stoch = F.one_hot(logits.argmax(-1), self.classes).to(deter.dtype)
-        return {"deter": deter, "stoch": stoch, "logits": logits}
+        return {"deter": deter, "stoch": stoch, "logprobs": logits}
 
     def _reset(self, state, prev_action, is_first):
         """Where is_first [B] is set, start from the initial state and a zero previous action."""
@@ -278,19 +278,19 @@ class RSSM(nn.Module):
         with action [N_c, N, A], N_c next states of each state: [N_c, N, ...]."""
         deter = self._deter_step(state, action)
         logits = self._dist(self.prior_net(deter))
-        return {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
+        return {"deter": deter, "stoch": self._sample(logits, generator), "logprobs": logits}
 
     def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True):
         """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior of s_t). Shapes [B, ...].
 
-        The prior is returned as {deter, logits} only: the loss needs its distribution, not a sample
+        The prior is returned as {deter, logprobs} only: the loss needs its distribution, not a sample
         (None with with_prior=False: `observe` computes the priors of all steps at once).
         """
         state, prev_action = self._reset(state, prev_action, is_first)
         deter = self._deter_step(state, prev_action)
-        prior = {"deter": deter, "logits": self._dist(self.prior_net(deter))} if with_prior else None
+        prior = {"deter": deter, "logprobs": self._dist(self.prior_net(deter))} if with_prior else None
         logits = self._dist(self.post_net(torch.cat([deter, embed], -1)))
-        post = {"deter": deter, "stoch": self._sample(logits, generator), "logits": logits}
+        post = {"deter": deter, "stoch": self._sample(logits, generator), "logprobs": logits}
         return post, prior
 
     def observe(self, embed, action, is_first, state=None, generator=None):
@@ -307,7 +307,7 @@ class RSSM(nn.Module):
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}    # [B, T, ...]
         # The prior p(z_t | h_t) depends on h_t alone, so it needs no loop: one batched call on all
         # B*T deterministic states is the same computation as T calls inside the loop, only faster.
-        prior = {"deter": post["deter"], "logits": self._dist(self.prior_net(post["deter"]))}
+        prior = {"deter": post["deter"], "logprobs": self._dist(self.prior_net(post["deter"]))}
         return post, prior
 
 
@@ -360,13 +360,13 @@ class WorldModel(nn.Module):
         # learning rate does not depend on the batch shape.
         pred = (recon + rew + con).mean()
 
-        dyn, rep = kl_losses(post["logits"], prior["logits"], self.cfg.free_nats)
+        dyn, rep = kl_losses(post["logprobs"], prior["logprobs"], self.cfg.free_nats)
         loss = self.cfg.pred_scale * pred + self.cfg.dyn_scale * dyn + self.cfg.rep_scale * rep
 
         with torch.no_grad():
             metrics = {
                 "wm_loss": loss.item(), "wm_pred": pred.item(), "wm_dyn": dyn.item(), "wm_rep": rep.item(),
-                "wm_kl": categorical_kl(post["logits"], prior["logits"]).mean().item(),
+                "wm_kl": categorical_kl(post["logprobs"], prior["logprobs"]).mean().item(),
                 "wm_recon": recon.mean().item(), "wm_reward_nll": rew.mean().item(),
                 "wm_cont_nll": con.mean().item(),
                 "wm_reward_mae": (self.reward.mean(feat) - reward).abs().mean().item(),

@@ -692,7 +692,7 @@ def test_learns_a_toy_latent_problem():
         lead = action.shape[:-1]
         deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)             # h' = [a, 0...]
         return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
-                "logits": state["logits"].expand(*lead, -1, -1)}
+                "logprobs": state["logprobs"].expand(*lead, -1, -1)}
     wm.rssm.imagine_step = imagine_step
     wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
     wm.cont_prob = lambda feat: torch.ones(feat.shape[:-1])
@@ -702,7 +702,7 @@ def test_learns_a_toy_latent_problem():
     stoch = torch.nn.functional.one_hot(torch.randint(0, 4, (B, T, 4), generator=g), 4).float()
     deter = torch.zeros(B, T, cfg.deter)
     deter[..., :D] = torch.rand(B, T, D, generator=g) * 2 - 1
-    post = {"deter": deter, "stoch": stoch, "logits": torch.log(0.97 * stoch + 0.01)}
+    post = {"deter": deter, "stoch": stoch, "logprobs": torch.log(0.97 * stoch + 0.01)}
 
     gen = torch.Generator().manual_seed(2)
     rewards = [agent.update(wm, post, gen)["imag_reward"] for _ in range(100)]
@@ -863,7 +863,7 @@ def test_imagining_n_c_actions_from_one_shared_state_equals_repeating_the_state(
     shared = wm.rssm.imagine_step(state, action, torch.Generator().manual_seed(2))
     rep = {k: v.expand(N_c, *v.shape).flatten(0, 1) for k, v in state.items()}
     flat = wm.rssm.imagine_step(rep, action.flatten(0, 1), torch.Generator().manual_seed(2))
-    for k in ("deter", "stoch", "logits"):
+    for k in ("deter", "stoch", "logprobs"):
         assert shared[k].shape == (N_c, *state[k].shape)
         torch.testing.assert_close(shared[k], flat[k].unflatten(0, (N_c, N)), rtol=1e-5, atol=1e-5)
 

@@ -414,7 +414,7 @@ def test_is_first_mid_sequence_restarts_at_that_step():
         post, prior = rssm.observe(embed, action, is_first)
         torch.manual_seed(2)
         fresh_post, fresh_prior = rssm.observe(embed[:, 5:], action[:, 5:], is_first[:, :5].clone())
-    for key in ("deter", "logits"):
+    for key in ("deter", "logprobs"):
         torch.testing.assert_close(post[key][0, 5], fresh_post[key][0, 0], atol=1e-6, rtol=0)
         torch.testing.assert_close(prior[key][0, 5], fresh_prior[key][0, 0], atol=1e-6, rtol=0)
     # row 1 was not reset at t=5: its state carries the history
@@ -429,9 +429,9 @@ def test_is_first_mid_sequence_matches_fresh_sequence_with_deterministic_samples
     with torch.no_grad():
         post, prior = rssm.observe(embed, action, is_first)
         fresh_post, fresh_prior = rssm.observe(embed[:, 5:], action[:, 5:], is_first[:, :5].clone())
-    for key in ("deter", "stoch", "logits"):
+    for key in ("deter", "stoch", "logprobs"):
         torch.testing.assert_close(post[key][0, 5:], fresh_post[key][0], atol=1e-5, rtol=0)
-    for key in ("deter", "logits"):   # the prior of obs_step is a distribution, not a sample
+    for key in ("deter", "logprobs"):   # the prior of obs_step is a distribution, not a sample
         torch.testing.assert_close(prior[key][0, 5:], fresh_prior[key][0], atol=1e-5, rtol=0)
     assert (post["deter"][1, 5:] - fresh_post["deter"][1]).abs().max().item() > 1e-3
     # and before t=5 the reset changes nothing
@@ -456,9 +456,9 @@ def test_action_at_episode_start_is_ignored():
         post2, prior2 = rssm.observe(embed, other, is_first)
         torch.manual_seed(3)
         post3, _ = rssm.observe(embed, torch.zeros_like(action), is_first)
-    for key in ("deter", "stoch", "logits"):
+    for key in ("deter", "stoch", "logprobs"):
         assert torch.equal(post[key], post2[key]), key
-    for key in ("deter", "logits"):
+    for key in ("deter", "logprobs"):
         assert torch.equal(prior[key], prior2[key]), key
     # ...while the other actions do matter
     assert (post["deter"][:, 1] - post3["deter"][:, 1]).abs().max().item() > 1e-4
@@ -470,17 +470,17 @@ def test_rssm_shapes():
     assert rssm.feat_dim == D + G * K
     init = rssm.initial(4)
     assert init["deter"].shape == (4, D)
-    assert init["stoch"].shape == init["logits"].shape == (4, G, K)
+    assert init["stoch"].shape == init["logprobs"].shape == (4, G, K)
     assert torch.equal(init["deter"][0], init["deter"][3])
     torch.testing.assert_close(init["deter"][0], torch.tanh(rssm.h0))
     assert ((init["stoch"] == 0) | (init["stoch"] == 1)).all() and (init["stoch"].sum(-1) == 1).all()
     assert rssm.feat(init).shape == (4, D + G * K)
     step = rssm.imagine_step(init, torch.zeros(4, A))
-    assert step["deter"].shape == (4, D) and step["stoch"].shape == step["logits"].shape == (4, G, K)
+    assert step["deter"].shape == (4, D) and step["stoch"].shape == step["logprobs"].shape == (4, G, K)
     embed, action, is_first = _observe_inputs(B=3, T=6, embed_dim=E, action_dim=A)
     post, prior = rssm.observe(embed, action, is_first)
     for states in (post, prior):
-        assert states["deter"].shape == (3, 6, D) and states["logits"].shape == (3, 6, G, K)
+        assert states["deter"].shape == (3, 6, D) and states["logprobs"].shape == (3, 6, G, K)
     assert post["stoch"].shape == (3, 6, G, K) and "stoch" not in prior   # the prior is not sampled
     assert rssm.feat(post).shape == (3, 6, D + G * K)
     # the posterior shares h_t with the prior (one GRU step per time step)
@@ -496,9 +496,9 @@ def test_observe_batched_prior_equals_the_prior_of_each_obs_step():
     g, state = torch.Generator().manual_seed(0), rssm.initial(3)
     for t in range(6):
         state, step_prior = rssm.obs_step(state, action[:, t], embed[:, t], is_first[:, t], g)
-        for k in ("deter", "stoch", "logits"):
+        for k in ("deter", "stoch", "logprobs"):
             torch.testing.assert_close(post[k][:, t], state[k])
-        torch.testing.assert_close(prior["logits"][:, t], step_prior["logits"])
+        torch.testing.assert_close(prior["logprobs"][:, t], step_prior["logprobs"])
 
 
 def test_layernorm_gru_shape_and_update_bias():
@@ -571,7 +571,7 @@ def test_world_model_loss_structure_and_eq8_sum():
     assert METRIC_KEYS <= set(m)
     assert all(isinstance(m[k], float) and math.isfinite(m[k]) for k in METRIC_KEYS)
     assert post["deter"].shape == (3, 6, 32)
-    assert post["stoch"].shape == post["logits"].shape == (3, 6, 4, 4)
+    assert post["stoch"].shape == post["logprobs"].shape == (3, 6, 4, 4)
     assert math.isclose(loss.item(), 2.0 * m["wm_pred"] + 0.3 * m["wm_dyn"] + 0.7 * m["wm_rep"], rel_tol=1e-5)
     assert math.isclose(m["wm_loss"], loss.item(), rel_tol=1e-6)
     assert math.isclose(m["wm_pred"], m["wm_recon"] + m["wm_reward_nll"] + m["wm_cont_nll"], rel_tol=1e-5)
