@@ -1,19 +1,20 @@
-"""Training entry point for FOCUS: config + CLI, replay buffer, and Algorithm 1.
+"""Training entry point for FOCUS: Algorithm 1 of the paper, with acting, evaluation and checkpoints.
 
 Paper: "FOCUS: High-Dimensional Model-Based RL via Focused Control Unit Sampling".
 This file implements Algorithm 1 (the outer loop that alternates environment interaction
 with world-model and behaviour learning). It is read top to bottom:
 
-    1. Config       one dataclass, every field a CLI flag; presets `tiny` (CPU, minutes) and `paper`.
-    2. CLI          parse_args / validate / save_config / load_config.
-    3. Replay       whole episodes as tensors, uniform sampling of length-T windows.
-    4. Algorithm 1  the training loop, evaluation, logging, checkpoints (further below).
+    1. Acting       the online posterior s_t and the planner's action a_t (lines 18-34), one episode's record
+    2. Plumbing     checkpoints, metrics.jsonl, pictures
+    3. Algorithm 1  build the models, one update (lines 4-16), the training loop (lines 1-36), evaluation
+
+The config (every hyperparameter a flag) is in config.py, the replay buffer in replay.py.
 
 Borrowed from DreamerV3 (Hafner et al., 2023), not from the FOCUS paper:
   - the "train ratio" (replayed time steps trained on per environment step) as the knob that
     sets how many gradient updates happen per collected frame;
   - uniform replay of fixed-length windows, each window starting from the model's initial state;
-  - the default hyperparameters of the world model and of the actor-critic.
+  - the hyperparameters of the paper preset (the tiny preset departs where config.py says why).
 
 Usage:
     python train.py --task humanoid_walk --config tiny
@@ -61,7 +62,7 @@ def parse_args(argv=None):
 
 
 # =============================================================================================
-# 4. Acting in the environment (Algorithm 1, lines 18-35)
+# 1. Acting in the environment (Algorithm 1, lines 18-35)
 # =============================================================================================
 
 class Acting:
@@ -157,7 +158,7 @@ def evaluate(env, acting, episodes, generator, record=False, video_size=64):
 
 
 # =============================================================================================
-# 5. Checkpoints, metrics and pictures
+# 2. Plumbing: checkpoints, metrics and pictures (not part of the algorithm)
 # =============================================================================================
 
 class NonFiniteLoss(RuntimeError):
@@ -264,7 +265,7 @@ def make_plots(logdir, unit_names, trace=None):
 
 
 # =============================================================================================
-# 6. Algorithm 1: the training loop
+# 3. Algorithm 1: the training loop
 # =============================================================================================
 
 def env_options(cfg):
