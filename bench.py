@@ -280,11 +280,13 @@ def run_parallel(cmds, jobs):
     (two multi-threaded torch processes on two cores slow each other down many times over)."""
     import os
     import subprocess
+    from pathlib import Path
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1"} if jobs > 1 else {}))
     running = []
     for cmd, log in cmds:
         while len([p for p in running if p.poll() is None]) >= jobs:
             time.sleep(2)
+        Path(log).parent.mkdir(parents=True, exist_ok=True)
         print("$", " ".join(cmd), ">", log, flush=True)
         running.append(subprocess.Popen(cmd, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT))
     for p in running:
