@@ -268,6 +268,7 @@ SWEEP_SETS = {
                              "--gamma", "0.996996996996997"],
     # one change each on top of the flat defaults
     "flat_slowreg01": ["--preference", "off", "--slow_critic_scale", "0.1"],
+    "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4"],   # the "flat" set of the sweep table
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],

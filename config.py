@@ -26,12 +26,13 @@ import torch
 # Config and presets
 # =============================================================================================
 # Defaults are the `tiny` preset: humanoid on two CPU cores in minutes.
-# NOTE (not in the paper): its learning rates (3e-4 world model and critic, 1e-4 actor) and gamma = 0.99
+# NOTE (not in the paper): its learning rates (3e-4 for the world model, actor and critic, TD-MPC2's) and gamma = 0.99
 # differ from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more updates;
 # the tiny preset makes about 3,000 in 50K frames. With DreamerV3's values the mean imagined return
 # (the critic's target) was still 4-5 after 50K frames on walker_stand and cartpole_balance
 # (results/run_logs from commit 5d3265c), far below the discounted returns obtained there. gamma = 0.99
-# is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap (results/README.md).
+# is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap. The actor's 3e-4
+# (not 1e-4) was chosen from the walker_stand sweep in results/sweep.md (one seed: 364 against 253 at 30K).
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
 # "8M frames"; with action_repeat=2 the agent makes half as many decisions.
 
@@ -83,7 +84,7 @@ class Config:
     cst_scale: float = field(default=1.0, metadata={"help": "weight of the consistency loss L_cst (Eq. 4)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
-    actor_lr: float = field(default=1e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
+    actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
     critic_lr: float = field(default=3e-4, metadata={"help": "critic Adam learning rate (paper preset: 3e-5)"})
     ac_eps: float = field(default=1e-5, metadata={"help": "actor and critic Adam epsilon"})
     ac_clip: float = field(default=100.0, metadata={"help": "actor and critic gradient-norm clip"})
