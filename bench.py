@@ -266,10 +266,12 @@ SWEEP_SETS = {
     # DreamerV3's 2023 rates and discount (the tiny preset's defaults before the learning issue)
     "flat_dreamerv3_rates": ["--preference", "off", "--wm_lr", "1e-4", "--actor_lr", "3e-5", "--critic_lr", "3e-5",
                              "--gamma", "0.996996996996997"],
-    # one change each on top of the flat defaults
-    "flat_slowreg01": ["--preference", "off", "--slow_critic_scale", "0.1"],
-    "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4"],   # the "flat" set of the sweep table
+    # the walker_stand sweep of results/sweep.md (made while the actor's default was 1e-4)
+    "focus_actor1e4": ["--actor_lr", "1e-4"],
+    "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4"],
+    "flat_actor1e4_slowreg01": ["--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1"],
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
+    # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
     "flat_baseline": ["--preference", "off", "--actor_baseline", "true"],

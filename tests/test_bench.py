@@ -1,4 +1,4 @@
-"""bench.py learn --collect_only: the results table is computed from finished runs only."""
+"""bench.py learn and sweep --collect_only: the results tables are computed from finished runs only."""
 
 import json
 import statistics
@@ -43,3 +43,18 @@ def test_random_baseline_is_reproducible(capsys):
     second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert first == second and first["reacher_easy"]["episodes"] == 2
     assert 0.0 <= first["reacher_easy"]["mean"] <= 1000.0  # DMC returns lie in [0, 1000]
+
+
+def test_sweep_table_final_auc_and_minutes_from_finished_runs(tmp_path, capsys):
+    runs, table = tmp_path / "sweep", tmp_path / "sweep.md"
+    fake_run(runs, "walker_stand-flat-s0", [(10_000, 100.0), (20_000, 200.0), (30_000, 300.0)], wall=600.0)
+    fake_run(runs, "walker_stand-flat-s1", [(10_000, 50.0), (20_000, 150.0), (30_000, 100.0)], wall=1200.0)
+    fake_run(runs, "walker_stand-defaults-s0", [(10_000, 80.0)])            # unfinished: left out
+    bench.main(["sweep", "--collect_only", "--runs", str(runs), "--table", str(table), "--sets", "flat",
+                "defaults", "--tasks", "walker_stand", "--seeds", "0", "1", "--steps", "30000"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary == {"walker_stand/flat": {"final": 200.0, "auc": 150.0, "seeds": 2}}
+    row = next(line for line in table.read_text().splitlines() if line.startswith("| flat |"))
+    # final 300 and 100, AUC (mean of the evaluations) 200 and 100, 10 and 20 minutes
+    assert "| 200.0 +- 100.0 | 150.0 +- 50.0 | 15.0 | 10.0 |" in row
+    assert "`--preference off`" in row and "| 0 1 |" in row

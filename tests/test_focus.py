@@ -877,12 +877,7 @@ def test_first_update_imagines_what_commit_55544c0_imagined():
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
     agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
-    g = torch.Generator().manual_seed(0)
-    B, T = 4, 8
-    batch = dict(obs=torch.randn(B, T, 5, generator=g), action=torch.rand(B, T, 3, generator=g) * 2 - 1,
-                 reward=torch.randn(B, T, generator=g), is_first=torch.zeros(B, T, dtype=torch.bool),
-                 cont=torch.ones(B, T))
-    batch["is_first"][:, 0] = True
+    batch = random_batch(4, 8, torch.Generator().manual_seed(0))
     with torch.no_grad():
         wm.reward.net[-1].weight.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(3))
         agent.critic.net[-1].weight.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(4))
