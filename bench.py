@@ -270,11 +270,12 @@ SWEEP_SETS = {
     "focus_actor1e4": ["--actor_lr", "1e-4"],
     "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4"],
     "flat_actor1e4_slowreg01": ["--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1"],
+    "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true"],
+    "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4"],   # the same flags at an older commit
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
-    "flat_baseline": ["--preference", "off", "--actor_baseline", "true"],
 }
 
 

@@ -30,7 +30,7 @@ import torch
 # differ from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more updates;
 # the tiny preset makes about 3,000 in 50K frames. With DreamerV3's values the mean imagined return
 # (the critic's target) was still 4-5 after 50K frames on walker_stand and cartpole_balance
-# (results/run_logs from commit 5d3265c), far below the discounted returns obtained there. gamma = 0.99
+# (results/run_logs/commit_5d3265c), far below the discounted returns obtained there. gamma = 0.99
 # is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap. The actor's 3e-4
 # (not 1e-4) was chosen from the walker_stand sweep in results/sweep.md (one seed: 364 against 253 at 30K).
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
