@@ -273,6 +273,8 @@ SWEEP_SETS = {
     "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true"],
     "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4"],   # the same flags at an older commit
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
+    # FOCUS with the current defaults (actor 3e-4): independent vs shared latent noise of the N_c candidates
+    "focus_shared_noise": ["--shared_noise", "true"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],

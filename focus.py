@@ -320,7 +320,10 @@ class Focus(nn.Module):
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
             stds.append(std.detach().mean())
             # line 12: N_c next states from one batched prior step (state [N] shared by the N_c actions)
-            nxt = wm.rssm.imagine_step(state, action, generator)        # [N_c, N, ...]
+            # NOTE (not in the paper): with --shared_noise the N_c candidates share the latent's sampling
+            # noise, so that line 14 picks the best action rather than the luckiest draw of the dynamics
+            # (independent draws make the chosen path optimistic: results/README.md, value calibration).
+            nxt = wm.rssm.imagine_step(state, action, generator, shared_noise=self.cfg.shared_noise)  # [N_c, N, ...]
             v_next = self.value(wm.rssm.feat(nxt))                      # [N_c, N]
             best = select_best(v_next)                                  # line 14: [N]
             state = {k: take(v, best) for k, v in nxt.items()}          # [N, ...]

@@ -239,10 +239,13 @@ class RSSM(nn.Module):
         probs = (1 - self.unimix) * probs + self.unimix / self.classes
         return torch.log(probs)
 
-    def _sample(self, logits, generator=None):
-        """Straight-through one-hot sample: value one-hot, gradient of the probabilities."""
+    def _sample(self, logits, generator=None, noise=None):
+        """Straight-through one-hot sample: value one-hot, gradient of the probabilities.
+
+        noise: Gumbel noise to use (broadcast against logits); drawn here when None."""
         # Gumbel-max draws exactly from Categorical(logits) and accepts a torch.Generator.
-        index = (logits + gumbel_noise(logits, generator)).argmax(-1)
+        noise = gumbel_noise(logits, generator) if noise is None else noise
+        index = (logits + noise).argmax(-1)
         onehot = F.one_hot(index, self.classes).to(logits.dtype)
         probs = logits.exp()
         return onehot + (probs - probs.detach())   # brackets: the value stays exactly one-hot
@@ -273,12 +276,18 @@ class RSSM(nn.Module):
         x = self.img_in(torch.cat([stoch, action], -1))
         return self.core(x, state["deter"])
 
-    def imagine_step(self, state, action, generator=None):
+    def imagine_step(self, state, action, generator=None, shared_noise=False):
         """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...];
-        with action [N_c, N, A], N_c next states of each state: [N_c, N, ...]."""
+        with action [N_c, N, A], N_c next states of each state: [N_c, N, ...].
+
+        shared_noise (with action [N_c, N, A]): the N_c samples of z_t use the same Gumbel noise
+        (common random numbers). Each is still an exact sample of its own p(z_t | h_t), but two
+        candidates differ only through their actions, not through the luck of their draws.
+        """
         deter = self._deter_step(state, action)
         logits = self._dist(self.prior_net(deter))
-        return {"deter": deter, "stoch": self._sample(logits, generator), "logprobs": logits}
+        noise = gumbel_noise(logits[0], generator) if shared_noise and action.dim() > 2 else None
+        return {"deter": deter, "stoch": self._sample(logits, generator, noise), "logprobs": logits}
 
     def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True):
         """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior of s_t). Shapes [B, ...].

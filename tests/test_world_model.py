@@ -760,3 +760,17 @@ def test_two_updates_give_the_losses_of_commit_55544c0():
         _, m = wm.update(batch)
         for k, v in want.items():
             assert m[k] == pytest.approx(v, rel=1e-5), k
+
+
+def test_shared_noise_candidates_differ_only_through_their_actions():
+    rssm = small_rssm(3, 5)
+    state = rssm.initial(6)
+    g = torch.Generator().manual_seed(0)
+    same = torch.rand(1, 6, 2, generator=g).expand(4, 6, 2)           # 4 candidates, identical actions
+    shared = rssm.imagine_step(state, same, torch.Generator().manual_seed(1), shared_noise=True)
+    independent = rssm.imagine_step(state, same, torch.Generator().manual_seed(1))
+    assert all(torch.equal(shared["stoch"][n], shared["stoch"][0]) for n in range(4))
+    assert any(not torch.equal(independent["stoch"][n], independent["stoch"][0]) for n in range(4))
+    # each candidate is still a sample of its own distribution: with one candidate nothing changes
+    one = rssm.imagine_step(state, same[:1], torch.Generator().manual_seed(1), shared_noise=True)
+    torch.testing.assert_close(one["stoch"][0], independent["stoch"][0])
