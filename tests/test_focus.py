@@ -688,7 +688,7 @@ def test_learns_a_toy_latent_problem():
     wm = WorldModel((OBS_DIM,), D, cfg)
     agent = Focus(wm.rssm.feat_dim, D, UNITS, cfg)
 
-    def imagine_step(state, action, generator=None):   # action [N_c, N, D] for a state [N, ...]
+    def imagine_step(state, action, generator=None, shared_noise=False):   # action [N_c, N, D], state [N, ...]
         lead = action.shape[:-1]
         deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)             # h' = [a, 0...]
         return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
