@@ -388,6 +388,31 @@ def train(cfg, resume=False):
         counters["next_log"] = counters["env_steps"] + cfg.log_every
         last_log = (now, counters["env_steps"])
 
+    def episode_finished(rec):
+        """Bookkeeping of a finished episode: counters, its return and value calibration, the bar."""
+        counters["episodes"] += 1
+        episode_returns.append(rec.ret)
+        calib = rec.calibration(cfg.gamma)
+        if calib:
+            calibration.append(calib)
+        bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
+                        "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
+
+    def evaluate_and_checkpoint_if_due():
+        """Between episodes: evaluation every eval_every frames, a checkpoint every checkpoint_every_s."""
+        nonlocal safe, last_ckpt
+        if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
+            result = run_eval(cfg, wm, agent, generators["model"])
+            while counters["next_eval"] <= counters["env_steps"]:
+                counters["next_eval"] += cfg.eval_every
+            bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
+            log(result)
+        safe = dict(counters)
+        if time.time() - last_ckpt > cfg.checkpoint_every_s:
+            checkpoint()
+            last_ckpt = time.time()
+
+    # ===================================== Algorithm 1 =====================================
     try:
         # prefill (line 1) is made of whole random episodes: the planner takes over at the first
         # episode that starts after `prefill` frames
@@ -422,29 +447,15 @@ def train(cfg, resume=False):
             if counters["env_steps"] >= counters["next_log"]:
                 log()
 
-            # ---- line 35: the finished episode goes into the replay buffer ----
+            # ---- line 35: the finished episode goes into the replay buffer; line 19: the next one ----
             if done:
                 replay.add_episode(rec.episode())
-                counters["episodes"] += 1
-                episode_returns.append(rec.ret)
-                calib = rec.calibration(cfg.gamma)
-                if calib:
-                    calibration.append(calib)
-                bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
-                                "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
+                episode_finished(rec)
                 obs = env.reset()
                 rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
                 acting.reset()
-                if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
-                    result = run_eval(cfg, wm, agent, generators["model"])
-                    while counters["next_eval"] <= counters["env_steps"]:
-                        counters["next_eval"] += cfg.eval_every
-                    bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
-                    log(result)
-                safe = dict(counters)
-                if time.time() - last_ckpt > cfg.checkpoint_every_s:
-                    checkpoint()
-                    last_ckpt = time.time()
+                evaluate_and_checkpoint_if_due()
+        # ==================================== the plumbing =====================================
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
         safe = dict(counters)
