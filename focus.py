@@ -312,8 +312,9 @@ class Focus(nn.Module):
             # (`actor(sg(s))`). The return still reaches a_t through the dynamics s_{t+1} = f(s_t, a_t);
             # what is cut is the path s_t -> pi(s_t) -> a_t, which would let the actor change earlier
             # actions just to put the policy's *input* somewhere more convenient.
-            u, u_units, probs = self.prompt(feats[-1].detach(), generator, n=N_c)  # line 10: u [N_c, N, D]
-            feat = feats[-1].detach().expand(N_c, *feats[-1].shape)    # [N_c, N, F]
+            s_t = feats[-1].detach()                                    # sg(s_t) [N, F]
+            u, u_units, probs = self.prompt(s_t, generator, n=N_c)      # line 10: u [N_c, N, D]
+            feat = s_t.expand(N_c, *s_t.shape)                          # [N_c, N, F]
             mean, std = self.policy(feat, u)                            # line 11: [N_c, N, D]
             action = sample_action(mean, std, generator)                # [N_c, N, D]
             if t == 0:                                                  # line 13: first step only
