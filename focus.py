@@ -32,8 +32,16 @@ from world_model import TwoHotHead, gumbel_noise, mlp, symlog, twohot
 # ----------------------------------------------------------------------------------------------
 
 def normal_kl(mean1, std1, mean2, std2):
-    """Closed-form KL(N(mean1, std1^2) || N(mean2, std2^2)) per dimension (elementwise)."""
+    """Closed-form KL(N(mean1, std1^2) || N(mean2, std2^2)) per dimension (elementwise):
+
+        KL = ln(std2 / std1) + (std1^2 + (mean1 - mean2)^2) / (2 std2^2) - 1/2
+
+    The KL that Eq. 3 and Eq. 4 sum. All four arguments broadcast against each other; the result
+    has their broadcast shape. It is 0 when the two Normals are equal and positive otherwise.
+    """
+    # BEGIN ASSIGNMENT normal_kl
     return torch.log(std2 / std1) + (std1 ** 2 + (mean1 - mean2) ** 2) / (2 * std2 ** 2) - 0.5
+    # END ASSIGNMENT normal_kl
 
 
 def diversity_loss(mean, std, u):  # Eq. 3
@@ -106,6 +114,58 @@ def imagination_weights(cont, gamma):
     return torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
 
 
+def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_scale=1.0, baseline=None):  # Eq. 5
+    """Eq. 5, the actor:  L_div + L_cst - V^lambda - eta * H(a | s, sg(u)), as we weigh and normalise it:
+
+        L = mean_{t, n} w_t * ( -(V^lambda_t - b_t) / S  -  eta * H_t )  +  div_scale * L_div  +  cst_scale * L_cst
+
+    ret [H, N]       V^lambda_t (lambda_return), with its graph: the return is back-propagated
+                     through the learned dynamics into the actions (and, through u, into pi_phi1)
+    scale []         S = max(1, P95 - P5) of the returns (ReturnNorm.scale)
+    entropy [H, N]   H_t = H[pi_phi2(a | sg(s_t), sg(u_t))] (normal_entropy of the policy's std)
+    weight [H, N]    w_t = prod_{j<t} gamma c_j (imagination_weights), constants
+    div, cst []      L_div (Eq. 3) and L_cst (Eq. 4) of the first imagined step
+    baseline [H, N]  b_t = v(s_t) with --actor_baseline; None means b_t = 0 (the default)
+    -> a scalar.
+
+    NOTE (not in the paper): the return is divided by S (DreamerV3's return normalisation), so that
+    eta and the L_div / L_cst weights mean the same on every task whatever its reward scale; Eq. 5
+    uses V^lambda as it is. Eq. 5 sums over t; we average over t and N (DreamerV3), so the
+    first-step L_div / L_cst enter once, each with its weight. The baseline is DreamerV3's and
+    dreamerv3-torch's: the critic's value of the state itself, normalised the same way.
+    """
+    # BEGIN ASSIGNMENT actor_loss
+    adv = ret / scale
+    if baseline is not None:
+        adv = adv - baseline / scale
+    return (weight * (-adv - eta * entropy)).mean() + div_scale * div + cst_scale * cst
+    # END ASSIGNMENT actor_loss
+
+
+def critic_loss(logits, target, slow_target, weight, bins, slow_scale):  # Eq. 5
+    """Eq. 5, the critic:  1/2 (v_psi(s_t) - sg(V^lambda_t))^2, in DreamerV3's two-hot form:
+
+        L = mean_{t, n} w_t * ( CE(twohot(symlog(sg(V^lambda_t))), p_t)  +  slow_scale * CE(twohot(symlog(v_slow(s_t))), p_t) )
+
+    where p_t = softmax(logits_t) is the critic's categorical over the K symlog bins, CE(y, p) =
+    -sum_k y_k ln p_k, and v_slow the slow EMA copy of the critic. logits [H, N, K], target [H, N]
+    (V^lambda; the function stops its gradient itself), slow_target [H, N], weight [H, N], bins [K]
+    -> a scalar.
+
+    NOTE (not in the paper): Eq. 5 writes the critic loss as a squared error. We use DreamerV3's
+    form: v is a categorical over 255 symlog bins trained by cross-entropy against the two-hot code
+    of sg(V^lambda) (robust to the return's scale), plus the same cross-entropy against the slow
+    critic's value (weight --slow_critic_scale), which keeps the critic from chasing its own
+    bootstrapped targets.
+    """
+    # BEGIN ASSIGNMENT critic_loss
+    logp = logits.log_softmax(-1)                                      # [H, N, K]
+    nll = -(twohot(symlog(target.detach()), bins) * logp).sum(-1)      # [H, N]
+    reg = -(twohot(symlog(slow_target.detach()), bins) * logp).sum(-1)
+    return (weight * (nll + slow_scale * reg)).mean()
+    # END ASSIGNMENT critic_loss
+
+
 def select_best(values):
     """Algorithm 1 line 14: for each trajectory, the candidate whose next state has the highest value.
 
@@ -155,12 +215,19 @@ class ReturnNorm(nn.Module):
         self.register_buffer("hi", torch.zeros(()))
 
     def update(self, ret):
+        """lo <- decay * lo + (1 - decay) * P5(ret),  hi <- the same with P95 (percentiles over all of ret,
+        linearly interpolated, as torch.quantile; no gradient). Both start at 0."""
+        # BEGIN ASSIGNMENT actor_loss
         q = torch.quantile(ret.detach().flatten().float(), torch.tensor([0.05, 0.95], device=ret.device))
         self.lo.mul_(self.decay).add_((1 - self.decay) * q[0])
         self.hi.mul_(self.decay).add_((1 - self.decay) * q[1])
+        # END ASSIGNMENT actor_loss
 
     def scale(self):
+        """S = max(1, hi - lo): returns that spread less than 1 are not scaled up."""
+        # BEGIN ASSIGNMENT actor_loss
         return torch.clamp(self.hi - self.lo, min=1.0)
+        # END ASSIGNMENT actor_loss
 
 
 class frozen:
@@ -212,12 +279,19 @@ class PreferencePolicy(nn.Module):
         # a fixed logit added per unit (--prior_logits name=value); zero by default.
         return self.net(feat) + self.prior_logits                      # [..., U]
 
-    def sample(self, feat, generator=None, n=None):
-        """-> Prompt(u over action dims [..., D], u over units [..., U], Bernoulli probabilities [..., U]).
+    def sample(self, feat, generator=None, n=None):  # Eq. 2, first half
+        """u ~ pi_phi1(s): one Bernoulli per control unit j, p_j = sigmoid(logit_j(s)), expanded to actions.
 
-        With n, draw n prompts per state: feat [N, F] -> [n, N, ...]. The n prompts share one
-        distribution pi_phi1(s), so the network runs once on the N states, not n times.
+            p = sigmoid(self.logits(feat))                  [..., U]
+            u_units ~ Bernoulli(p), straight-through        [..., U]   (straight_through_bernoulli)
+            u_i = u_units[j] for every action dimension i of unit j:  u = u_units @ unit_to_dim   [..., D]
+
+        feat [N, F] -> Prompt(u [N, D], u_units [N, U], probs [N, U]). With n, n prompts per state:
+        [n, N, ...]; the n prompts share one distribution pi_phi1(s), so the network runs once on the N
+        states, not n times. With cfg.prompt == "gumbel_topk", u_units = gumbel_topk(logits, self.k)
+        (the Appendix C.7 ablation) instead of the Bernoullis.
         """
+        # BEGIN ASSIGNMENT preference_policy
         logits = self.logits(feat)
         if n is not None:
             logits = logits.expand(n, *logits.shape)                  # [n, N, U]
@@ -227,6 +301,7 @@ class PreferencePolicy(nn.Module):
         else:
             u_units = straight_through_bernoulli(probs, generator)
         return Prompt(u_units @ self.unit_to_dim, u_units, probs)     # [..., U] @ [U, D] -> [..., D]
+        # END ASSIGNMENT preference_policy
 
 
 class InteractionPolicy(nn.Module):
@@ -237,12 +312,23 @@ class InteractionPolicy(nn.Module):
         self.use_prompt = use_prompt
         self.net = mlp(feat_dim + (action_dim if use_prompt else 0), cfg.hidden, cfg.mlp_layers, 2 * action_dim)
 
-    def forward(self, feat, u=None):
-        # NOTE (not in the paper): the paper does not give the Normal's parameterisation; we use
-        # DreamerV3's: mean = tanh(.), std = 0.9 * sigmoid(. + 2) + 0.1 (in [0.1, 1], ~0.9 at start).
+    def forward(self, feat, u=None):  # Eq. 2, second half
+        """pi_phi2(a | s, u): a diagonal Normal over the D action dimensions, conditioned on the prompt.
+
+            x = concat(s, u)  (s alone when the preference policy is off, u is then None)
+            m, r = split(self.net(x))                       [..., D] each
+            mean = tanh(m),   std = 0.9 * sigmoid(r + 2) + 0.1
+
+        feat [..., F], u [..., D] -> (mean [..., D], std [..., D]).
+
+        NOTE (not in the paper): the paper does not give the Normal's parameterisation; we use
+        DreamerV3's: mean = tanh(.), std = 0.9 * sigmoid(. + 2) + 0.1 (in [0.1, 1], ~0.9 at start).
+        """
+        # BEGIN ASSIGNMENT preference_policy
         x = torch.cat([feat, u], -1) if self.use_prompt else feat
         mean, std = self.net(x).chunk(2, -1)
         return torch.tanh(mean), (1.0 - 0.1) * torch.sigmoid(std + 2.0) + 0.1
+        # END ASSIGNMENT preference_policy
 
 
 def sample_action(mean, std, generator=None):
@@ -256,8 +342,13 @@ def sample_action(mean, std, generator=None):
 
 
 def normal_entropy(std):
-    """Entropy of a diagonal Normal, summed over the action dimensions: [..., D] -> [...]."""
+    """Entropy of a diagonal Normal, summed over the action dimensions: [..., D] -> [...].
+
+        H = sum_i ( ln std_i + 1/2 ln(2 pi e) )     (it does not depend on the mean)
+    """
+    # BEGIN ASSIGNMENT actor_loss
     return (torch.log(std) + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
+    # END ASSIGNMENT actor_loss
 
 
 # ----------------------------------------------------------------------------------------------
@@ -296,12 +387,25 @@ class Focus(nn.Module):
         return self.critic.mean(feat)
 
     # -- Algorithm 1, lines 8-15 -----------------------------------------------------------------
-    def imagine(self, wm, start, generator=None):
+    def imagine(self, wm, start, generator=None):  # Algorithm 1, lines 8-15
         """Roll out H steps from start states [N, ...] with N_c candidates per step.
 
-        Returns a dict: feat [H+1, N, F], value [H+1, N], reward / cont / u [H, N, ...],
-        and the diversity / consistency losses of the first step.
+        For t = 0 .. H-1, from the current states s_t [N] (policies see sg(s_t)):
+            line 10   N_c prompts per state          u^n ~ pi_phi1(sg(s_t))         self.prompt(.., n=N_c)
+            line 11   one action per prompt          a^n ~ pi_phi2(sg(s_t), u^n)     self.policy, sample_action
+            line 12   one next state per action      s^n ~ p(s' | s_t, a^n)          wm.rssm.imagine_step
+            line 14   keep the best candidate        n* = argmax_n v(s^n)             self.value, select_best, take
+                      s_{t+1} = s^{n*}; record v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}) and sg(u^{n*})
+            line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
+                      divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"
+        Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
+        next states. With the preference policy off, N_c = 1 and u is None.
+
+        Returns a dict: feat [H+1, N, F] (s_0 = the start states), value [H+1, N], reward / cont
+        [H, N], u [H, N, D] (detached; None without prompts), div / cst [] (0 without prompts),
+        first (mean / std / u / u_units / probs of step 0, [N_c, N, ...]) and action_std [].
         """
+        # BEGIN ASSIGNMENT imagine
         H, N_c = self.cfg.horizon, self.n_c
         state = start
         feats, values, rewards, conts, prompts, stds = [wm.rssm.feat(state)], [], [], [], [], []
@@ -349,6 +453,7 @@ class Focus(nn.Module):
         traj["first"] = first
         traj["action_std"] = torch.stack(stds).mean()                  # diagnostics: mean std of pi_phi2
         return traj
+        # END ASSIGNMENT imagine
 
     # -- Algorithm 1, line 16: Eq. 5 ---------------------------------------------------------------
     def update(self, wm, post, generator=None):
@@ -368,48 +473,34 @@ class Focus(nn.Module):
         with frozen(wm, self.critic):   # world model and critic are not trained by the actor loss
             traj = self.imagine(wm, start, generator)
             ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)  # [H, N]
-            # the entropy of a_t | s_t, sg(u_t): a second pass with the chosen prompt detached.
+            # entropy [H, N] = H(a_t | sg(s_t), sg(u_t)): a second pass of pi_phi2 at the imagined states
+            # feat[:-1] with the chosen prompts u detached (Eq. 5's sg(u)), then normal_entropy of its std.
+            # BEGIN ASSIGNMENT actor_loss
             # NOTE (not in the paper): the states are detached too (as DreamerV3 does), so the entropy
             # bonus shapes the policy at each state and does not push on earlier actions or prompts.
-            _, std = self.policy(traj["feat"][:-1].detach(), traj["u"])        # [H, N, D]
+            u = None if traj["u"] is None else traj["u"].detach()              # sg(u_t) [H, N, D]
+            _, std = self.policy(traj["feat"][:-1].detach(), u)                # [H, N, D]
             entropy = normal_entropy(std)                                      # [H, N]
+            # END ASSIGNMENT actor_loss
         weight = imagination_weights(traj["cont"], cfg.gamma)                  # [H, N]
         self.retnorm.update(ret)
         S = self.retnorm.scale()
-        # NOTE (not in the paper): the return divided by S = max(1, P95 - P5) of the returns (DreamerV3's
-        # return normalisation), so that the entropy weight eta and the L_div / L_cst weights mean
-        # the same on every task whatever its reward scale. Eq. 5 uses V^lambda as it is.
-        adv = ret / S
-        if cfg.actor_baseline:
-            # NOTE (not in the paper): DreamerV3 and dreamerv3-torch subtract the critic's value of the
-            # state itself (normalised the same way) from the return in the backprop actor loss
-            adv = adv - traj["value"][:-1] / S
-        # NOTE (not in the paper): Eq. 5 sums over t; we average over t and N (DreamerV3), so the
-        # first-step L_div / L_cst enter once, each with its config weight.
-        actor_loss = ((weight * (-adv - cfg.eta * entropy)).mean()
-                      + cfg.div_scale * traj["div"] + cfg.cst_scale * traj["cst"])
+        loss_actor = actor_loss(ret, S, entropy, weight, traj["div"], traj["cst"], cfg.eta, cfg.div_scale,
+                                cfg.cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None)
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        loss_actor.backward()
         actor_params = [p for g in self.actor_opt.param_groups for p in g["params"]]
         actor_grad = nn.utils.clip_grad_norm_(actor_params, cfg.ac_clip)
         self.actor_opt.step()
 
         # ---- critic: two-hot cross-entropy against sg(V^lambda) + slow-critic regulariser ---------
-        # NOTE (not in the paper): Eq. 5 writes the critic loss as 1/2 (v - sg(V^lambda))^2. We use
-        # DreamerV3's form of it: v is a categorical over 255 symlog bins trained by cross-entropy
-        # against the two-hot code of sg(V^lambda) (robust to the return's scale), plus the same
-        # cross-entropy against a slow EMA copy of the critic (weight --slow_critic_scale), which
-        # keeps the critic from chasing its own bootstrapped targets.
         feat = traj["feat"][:-1].detach()                                      # [H, N, F]
-        target = ret.detach()
-        logp = self.critic.logits(feat).log_softmax(-1)                        # [H, N, 255]
         with torch.no_grad():
             slow_target = self.slow_critic.mean(feat)                          # [H, N]
-        nll = -(twohot(symlog(target), self.critic.bins) * logp).sum(-1)
-        reg = -(twohot(symlog(slow_target), self.critic.bins) * logp).sum(-1)
-        critic_loss = (weight * (nll + cfg.slow_critic_scale * reg)).mean()
+        loss_critic = critic_loss(self.critic.logits(feat), ret, slow_target, weight, self.critic.bins,
+                                  cfg.slow_critic_scale)
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        loss_critic.backward()
         critic_grad = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.ac_clip)
         self.critic_opt.step()
         with torch.no_grad():   # slow critic <- EMA of the critic
@@ -417,7 +508,7 @@ class Focus(nn.Module):
                 p_slow.lerp_(p, cfg.slow_critic_rate)
 
         metrics = {
-            "actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
+            "actor_loss": loss_actor.item(), "critic_loss": loss_critic.item(),
             "L_div": traj["div"].item(), "L_cst": traj["cst"].item(),
             "policy_entropy": entropy.mean().item(), "return_scale": S.item(),
             "imag_return": ret.mean().item(), "imag_reward": traj["reward"].mean().item(),

@@ -37,14 +37,21 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 BEGIN, END = "# BEGIN ASSIGNMENT", "# END ASSIGNMENT"
 
 # Where the paper (or DreamerV3) states each equation. It becomes the NotImplementedError message.
-POINTERS = {
+POINTERS = {   # in the order of the paper: world model, policies, their losses, imagination, planning
     "symlog_twohot": "DreamerV3 symlog / two-hot, Appendix A",
+    "rssm_step": "Eq. 7, Appendix A",
     "kl_losses": "Eq. 8, Appendix A",
+    "world_model_loss": "Eq. 8, Appendix A",
+    "preference_policy": "Eq. 2, Section 3.2",
     "straight_through": "Eq. 2 and Section 3.3",
+    "normal_kl": "Eq. 3-4, Section 3.3",
     "diversity_loss": "Eq. 3, Section 3.3",
     "consistency_loss": "Eq. 4, Section 3.3",
-    "lambda_return": "Eq. 5, Section 3.3",
+    "imagine": "Algorithm 1 lines 8-15, Section 3.3",
     "select_best": "Algorithm 1 line 14, Section 3.3",
+    "lambda_return": "Eq. 5, Section 3.3",
+    "actor_loss": "Eq. 5, Section 3.3",
+    "critic_loss": "Eq. 5, Section 3.3",
     "smc_log_weights": "Eq. 6, Section 3.4",
     "smc_planning": "Eq. 6 and Algorithm 1 lines 22-32, Section 3.4",
 }
@@ -97,16 +104,21 @@ def find_blocks(rel, lines):
     return blocks
 
 
-def function_at(tree, lineno):
-    """Qualified name of the innermost def around a 1-based line, e.g. 'SMCPlanner.act'."""
+def node_at(tree, lineno):
+    """(qualified name, node) of the innermost def around a 1-based line, e.g. ('SMCPlanner.act', <def>)."""
     node, names = tree, []
     while True:
         inner = [c for c in ast.iter_child_nodes(node) if isinstance(c, (ast.FunctionDef, ast.ClassDef))
                  and c.lineno <= lineno <= c.end_lineno]
         if not inner:
-            return ".".join(names) or "(module level)"
+            return ".".join(names) or "(module level)", node
         node = inner[0]
         names.append(node.name)
+
+
+def function_at(tree, lineno):
+    """Qualified name of the innermost def around a 1-based line, e.g. 'SMCPlanner.act'."""
+    return node_at(tree, lineno)[0]
 
 
 def scan(root=ROOT):
@@ -134,6 +146,88 @@ def where(found, name):
     """'file: function, function' for every block of one assignment."""
     return "; ".join(f"{rel}: " + ", ".join(function_at(tree, b + 1) for n, b, _ in blocks if n == name)
                      for rel, (_, blocks, tree) in found.items() if any(n == name for n, _, _ in blocks))
+
+
+# ----------------------------------------------------------------------------------------------
+# The handout: written from the source's docstrings and the tests' own descriptions, so it cannot drift
+# ----------------------------------------------------------------------------------------------
+
+END_TO_END = ("python -m pytest -m end_to_end",                            # a small model, 400 frames
+              "python train.py --task cartpole_balance --config tiny --steps 3000")   # the real preset
+
+
+def marked_tests(root=ROOT):
+    """{marker: [(path, test name, description)]} of the test functions in tests/ and their markers.
+
+    The description is the first paragraph of the test's docstring, or else its leading comment lines.
+    """
+    out = {}
+    for rel in project_files(root):
+        if not (rel.startswith("tests/") and rel.endswith(".py")):
+            continue
+        with open(os.path.join(root, rel), encoding="utf-8") as f:
+            lines = f.read().splitlines()
+        for node in ast.parse("\n".join(lines), rel).body:
+            if not (isinstance(node, ast.FunctionDef) and node.name.startswith("test_")):
+                continue
+            marks = [d.attr for d in node.decorator_list   # @pytest.mark.NAME, not @pytest.mark.parametrize(...)
+                     if isinstance(d, ast.Attribute) and isinstance(d.value, ast.Attribute) and d.value.attr == "mark"]
+            doc = ast.get_docstring(node)
+            if doc:
+                text = doc.split("\n\n")[0]
+            else:   # the comment lines that open the body, above its first statement
+                first = node.body[0].lineno - 1              # 0-based index of the first statement
+                start = first
+                while lines[start - 1].strip().startswith("#"):
+                    start -= 1
+                text = " ".join(l.strip().lstrip("#").strip() for l in lines[start:first])
+            for m in marks:
+                out.setdefault(m, []).append((rel, node.name, " ".join(text.split())))
+    return out
+
+
+def handout(found, names, tests=None):
+    """HANDOUT.md for a student copy: per assignment, what to write (the signatures and docstrings
+    of the blanked functions: the equation, the shapes), the paper pointer, what the tests check,
+    and the command that checks the work; at the end, the end-to-end check."""
+    tests = marked_tests() if tests is None else tests
+    out = ["# Handout", "",
+           "Each section is one assignment. In each function it names, replace the `raise NotImplementedError(...)`",
+           "line between `# BEGIN ASSIGNMENT <name>` and `# END ASSIGNMENT <name>` with your code, and keep the",
+           "markers. The docstring and the comments above the markers are the specification; read the paper",
+           "pointer first. `...` stands for code of the file that is not part of the assignment.", ""]
+    for name in names:
+        out += [f"## {name}", "", f"**In the paper:** {POINTERS[name]}.", "",
+                f"**Blanked:** {where(found, name)}.", ""]
+        for rel, (lines, blocks, tree) in found.items():
+            for n, b, e in blocks:
+                if n != name:
+                    continue
+                qual, node = node_at(tree, b + 1)
+                body = node.body[0]                                   # the docstring, if there is one
+                indent = lines[body.lineno - 1][:len(lines[body.lineno - 1]) - len(lines[body.lineno - 1].lstrip())]
+                out += [f"### `{rel}`: `{qual}`", "", "```python"]
+                out += [l.rstrip("\n") for l in lines[node.lineno - 1:body.lineno - 1]]      # the def line(s)
+                if ast.get_docstring(node):
+                    out += [l.rstrip("\n") for l in lines[body.lineno - 1:body.end_lineno]]  # the specification
+                context, i = [], b - 1   # comment lines right above BEGIN: what a block inside a body must set
+                while lines[i].strip().startswith("#"):
+                    context.insert(0, lines[i].rstrip("\n"))
+                    i -= 1
+                if i + 1 > body.end_lineno:                            # code between docstring and block
+                    out.append(indent + "...")
+                out += context + [l.rstrip("\n") for l in blank(lines[b:e + 1], [(n, 0, e - b)], [n])]
+                if e + 1 < node.end_lineno:
+                    out.append(indent + "...")
+                out += ["```", ""]
+        out += ["**What the tests check:**", ""]
+        out += [f"- `{rel}::{test}`: {text}" if text else f"- `{rel}::{test}`" for rel, test, text in tests.get(name, [])]
+        out += ["", f"**Check your work:** `python -m pytest -m {name}`", ""]
+    out += ["## When every blank is filled", "",
+            f"`{END_TO_END[0]}` trains the whole agent for 400 frames with a small model, then evaluates and",
+            f"plots it. `{END_TO_END[1]}` is the real tiny preset on a short budget: it should",
+            "finish without an error and write its plots and checkpoint to `runs/` (the README says how long it takes).", ""]
+    return "\n".join(out)
 
 
 def blank(lines, blocks, chosen):
@@ -189,7 +283,10 @@ def main(argv=None):
         else:
             shutil.copy2(os.path.join(ROOT, rel), dest)
 
-    print(f"student copy written to {out}; blanked:")
+    with open(os.path.join(out, "HANDOUT.md"), "w", encoding="utf-8") as f:
+        f.write(handout(found, chosen))
+
+    print(f"student copy written to {out} (the assignments are in HANDOUT.md); blanked:")
     for name in chosen:
         print(f"  {name:18s} {where(found, name)}  ({POINTERS[name]})")
     print("students check their work with:")

@@ -271,10 +271,15 @@ class RSSM(nn.Module):
 
         action may carry extra leading dims ([N_c, N, A] for a state [N, ...]): the state is then
         shared by all N_c actions, and h_t comes out [N_c, N, D].
+
+            x_t = img_in(concat(flatten(z_{t-1}), a_{t-1}))     [..., hidden]
+            h_t = core(x_t, h_{t-1})                            [..., D]   (LayerNormGRU)
         """
+        # BEGIN ASSIGNMENT rssm_step
         stoch = state["stoch"].flatten(-2).expand(*action.shape[:-1], -1)
         x = self.img_in(torch.cat([stoch, action], -1))
         return self.core(x, state["deter"])
+        # END ASSIGNMENT rssm_step
 
     def imagine_step(self, state, action, generator=None, shared_noise=False):
         """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...];
@@ -283,24 +288,40 @@ class RSSM(nn.Module):
         shared_noise (with action [N_c, N, A]): the N_c samples of z_t use the same Gumbel noise
         (common random numbers). Each is still an exact sample of its own p(z_t | h_t), but two
         candidates differ only through their actions, not through the luck of their draws.
+
+            h_t = self._deter_step(state, action)
+            logprobs = self._dist(prior_net(h_t))              [..., G, K]   (p(z_t | h_t), unimix)
+            z_t = self._sample(logprobs, generator, noise)     [..., G, K]   (noise: the first
+                  candidate's gumbel_noise(logprobs[0]) with shared_noise, else None)
+        -> {"deter": h_t, "stoch": z_t, "logprobs": logprobs}
         """
+        # BEGIN ASSIGNMENT rssm_step
         deter = self._deter_step(state, action)
         logits = self._dist(self.prior_net(deter))
         noise = gumbel_noise(logits[0], generator) if shared_noise and action.dim() > 2 else None
         return {"deter": deter, "stoch": self._sample(logits, generator, noise), "logprobs": logits}
+        # END ASSIGNMENT rssm_step
 
     def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True):
         """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior of s_t). Shapes [B, ...].
 
         The prior is returned as {deter, logprobs} only: the loss needs its distribution, not a sample
         (None with with_prior=False: `observe` computes the priors of all steps at once).
+
+            where is_first: s_{t-1} = the initial state, a_{t-1} = 0      (self._reset)
+            h_t = self._deter_step(s_{t-1}, a_{t-1})
+            prior:      {"deter": h_t, "logprobs": self._dist(prior_net(h_t))}
+            posterior:  logprobs = self._dist(post_net(concat(h_t, e_t))),  z_t = self._sample(logprobs, generator)
+                        {"deter": h_t, "stoch": z_t, "logprobs": logprobs}
         """
+        # BEGIN ASSIGNMENT rssm_step
         state, prev_action = self._reset(state, prev_action, is_first)
         deter = self._deter_step(state, prev_action)
         prior = {"deter": deter, "logprobs": self._dist(self.prior_net(deter))} if with_prior else None
         logits = self._dist(self.post_net(torch.cat([deter, embed], -1)))
         post = {"deter": deter, "stoch": self._sample(logits, generator), "logprobs": logits}
         return post, prior
+        # END ASSIGNMENT rssm_step
 
     def observe(self, embed, action, is_first, state=None, generator=None):
         """Filter a [B, T] sequence. action[:, t] is a_{t-1}, the action that led to x_t.
@@ -352,12 +373,25 @@ class WorldModel(nn.Module):
     def cont_prob(self, feat):
         return torch.sigmoid(self.cont(feat).squeeze(-1))
 
-    def loss(self, batch):
-        """Eq. 8 on a [B, T] batch -> (loss, posterior states [B, T, ...], metrics dict of floats)."""
+    def loss(self, batch):  # Eq. 8
+        """Eq. 8 on a [B, T] batch -> (loss, posterior states [B, T, ...], metrics dict of floats).
+
+            recon_t = sum_i (g(s_t)_i - symlog(x_t)_i)^2            state vectors (DreamerV3 symlog-MSE)
+                    = sum_pixels (g(s_t) - x_t / 255)^2             images (unit-variance Gaussian)
+            rew_t   = -ln p(r_t | s_t)                              self.reward.loss (two-hot)
+            con_t   = -ln p(c_t | s_t)                              Bernoulli with logit self.cont(s_t)
+            pred    = mean_{b, t} (recon_t + rew_t + con_t)
+            dyn, rep = kl_losses(posterior log-probs, prior log-probs, free_nats)
+            loss    = pred_scale * pred + dyn_scale * dyn + rep_scale * rep     (1, 0.5, 0.1)
+
+        The solution defines recon, rew, con ([B, T] each), pred, dyn, rep and loss: the metrics
+        below read them.
+        """
         obs, action, reward, cont = batch["obs"], batch["action"], batch["reward"], batch["cont"]
         post, prior = self.rssm.observe(self.embed(obs), action, batch["is_first"])
         feat = self.rssm.feat(post)                                    # [B, T, F]
 
+        # BEGIN ASSIGNMENT world_model_loss
         # L_pred = -ln p(x_t | s_t) - ln p(r_t | s_t) - ln p(c_t | s_t), each summed over its dims
         if self.pixels:   # unit-variance Gaussian on [0, 1] pixels == squared error (up to a constant)
             recon = ((self.decoder(feat) - obs.float() / 255.0) ** 2).sum((-3, -2, -1))
@@ -371,6 +405,7 @@ class WorldModel(nn.Module):
 
         dyn, rep = kl_losses(post["logprobs"], prior["logprobs"], self.cfg.free_nats)
         loss = self.cfg.pred_scale * pred + self.cfg.dyn_scale * dyn + self.cfg.rep_scale * rep
+        # END ASSIGNMENT world_model_loss
 
         with torch.no_grad():
             metrics = {

@@ -10,6 +10,7 @@ The subprocesses run only the marked tests (`-m`), stop at the first failure (`-
 (`-q`), so that the whole file stays well under a minute on two cores.
 """
 
+import ast
 import os
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import sys
 import pytest
 
 import make_assignment
-from make_assignment import BEGIN, END, POINTERS, MarkerError, find_blocks, scan
+from make_assignment import BEGIN, END, END_TO_END, POINTERS, MarkerError, find_blocks, handout, marked_tests, scan
 
 ROOT = make_assignment.ROOT
 NAMES = list(POINTERS)
@@ -72,6 +73,62 @@ def test_blanked_assignment_fails_its_tests(name, tmp_path):
     assert f"NotImplementedError: {name}: see {POINTERS[name]} of the paper" in text, text
 
 
+def test_blanked_kit_fails_the_end_to_end_check(all_blanked):
+    # the check a student runs after filling every blank: red while any blank is left
+    code, text = pytest_marked("end_to_end", all_blanked)
+    assert code == 1 and "NotImplementedError" in text, text
+
+
+def test_every_equation_and_line_group_of_algorithm_1_has_an_assignment():
+    pointers = " ".join(POINTERS.values())
+    for eq in range(2, 9):   # Eq. 1 defines the action space; Eq. 2-8 are the method
+        assert f"Eq. {eq}" in pointers or (eq in (3, 4) and "Eq. 3-4" in pointers), eq
+    for lines in ("lines 8-15", "line 14", "lines 22-32"):   # imagination, selection, planning
+        assert f"Algorithm 1 {lines}" in pointers, lines
+
+
+# ----------------------------------------------------------------------------------------------
+# The handout
+# ----------------------------------------------------------------------------------------------
+
+def test_copy_has_a_handout_of_the_chosen_assignments_only(tmp_path):
+    out = tmp_path / "copy"
+    make_copy(["imagine", "normal_kl"], out)
+    text = (out / "HANDOUT.md").read_text(encoding="utf-8")
+    assert "## imagine" in text and "## normal_kl" in text and "## diversity_loss" not in text
+    assert text.index("## normal_kl") < text.index("## imagine")          # in the paper's order
+    for name in ("imagine", "normal_kl"):
+        assert f"**In the paper:** {POINTERS[name]}." in text
+        assert f"**Check your work:** `python -m pytest -m {name}`" in text
+    assert "def normal_kl(mean1, std1, mean2, std2):" in text and "def imagine(self, wm, start, generator=None):" in text
+    assert '        raise NotImplementedError("imagine: see Algorithm 1 lines 8-15, Section 3.3 of the paper")' in text
+    assert "tests/test_focus.py::test_imagine_matches_a_literal_loop_over_starts_and_candidates" in text
+    assert END_TO_END[0] in text and END_TO_END[1] in text
+
+
+def test_handout_holds_each_blanked_functions_docstring_and_tests_verbatim():
+    # generated from the source: every blanked function's docstring and every marked test is in it
+    found = scan(ROOT)
+    text = handout(found, NAMES)
+    tests = marked_tests(ROOT)
+    for rel, (lines, blocks, tree) in found.items():
+        for name, b, _ in blocks:
+            _, node = make_assignment.node_at(tree, b + 1)
+            doc = node.body[0]
+            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
+                assert "".join(lines[doc.lineno - 1:doc.end_lineno]).rstrip("\n") in text, (rel, node.name)
+    for name in NAMES:
+        assert tests.get(name), f"no test carries the marker {name}"
+        for rel, test, _ in tests[name]:
+            assert f"`{rel}::{test}`" in text
+
+
+def test_every_marked_test_says_what_it_checks():
+    # the handout's "what the tests check" comes from each test's docstring or opening comments
+    missing = [(m, test) for m, entries in marked_tests(ROOT).items() for _, test, text in entries if not text]
+    assert not missing, missing
+
+
 # ----------------------------------------------------------------------------------------------
 # What a student copy contains
 # ----------------------------------------------------------------------------------------------
@@ -102,11 +159,11 @@ def test_blanked_copy_holds_the_raise_line_and_not_the_body(all_blanked):
 def test_copy_holds_every_project_file_and_no_instructor_file(all_blanked):
     copied = sorted(os.path.relpath(os.path.join(d, n), all_blanked).replace(os.sep, "/")
                     for d, _, names in os.walk(all_blanked) for n in names)
-    assert copied == sorted(make_assignment.project_files(ROOT))
+    assert copied == sorted(make_assignment.project_files(ROOT) + ["HANDOUT.md"])
     for rel in ("envs.py", "train.py", "pytest.ini", "requirements.txt", "tests/conftest.py", "tests/test_focus.py"):
         assert rel in copied
     assert "make_assignment.py" not in copied and "tests/test_assignments.py" not in copied
-    unmarked = [rel for rel in copied if rel not in scan(ROOT)]   # files without markers: byte for byte
+    unmarked = [rel for rel in copied if rel not in scan(ROOT) and rel != "HANDOUT.md"]   # byte for byte
     for rel in unmarked:
         with open(os.path.join(ROOT, rel), "rb") as a, open(all_blanked / rel, "rb") as b:
             assert a.read() == b.read(), rel

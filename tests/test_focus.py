@@ -4,8 +4,9 @@ Read top to bottom: first the literal references (the paper's sums written as pl
 over indices, with python floats and `math`), then one section per assignment, then the agent
 (prompts, imagination, gradient flow, a toy problem it must learn, determinism).
 
-Assignment markers (`pytest -m diversity_loss` etc.): diversity_loss, consistency_loss,
-lambda_return, select_best, straight_through.
+Assignment markers (`pytest -m diversity_loss` etc.): normal_kl, preference_policy, straight_through,
+diversity_loss, consistency_loss, imagine, select_best, lambda_return, actor_loss, critic_loss
+(rssm_step marks one test here too).
 """
 
 import copy
@@ -15,10 +16,14 @@ import math
 import pytest
 import torch
 
-from focus import (Focus, PreferencePolicy, consistency_loss, diversity_loss, gumbel_topk, imagination_weights,
-                   lambda_return, per_pair_and_dim, select_best, straight_through_bernoulli, take)
+import focus
+from focus import (Focus, InteractionPolicy, PreferencePolicy, ReturnNorm, actor_loss, consistency_loss, critic_loss,
+                   diversity_loss, gumbel_topk, imagination_weights, lambda_return, normal_entropy, normal_kl,
+                   per_pair_and_dim, select_best, straight_through_bernoulli, take)
 from config import Config
-from world_model import WorldModel
+from world_model import RSSM, WorldModel
+# the world model's literal references and deterministic sampler, reused for the critic and imagination
+from test_world_model import log_softmax_literal, mode_sample, symlog_literal, twohot_literal
 
 OBS_DIM, ACTION_DIM = 5, 3
 UNITS = [[0], [1], [2]]  # one control unit per action dimension
@@ -112,6 +117,44 @@ def monte_carlo_literal(reward, value, cont, gamma):
     return out
 
 
+def percentile_literal(values, q):
+    """The q-quantile of a list, linearly interpolated between the two nearest order statistics
+    (torch.quantile's default): position q * (n - 1) in the sorted list."""
+    xs = sorted(values)
+    pos = q * (len(xs) - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (pos - lo) * (xs[hi] - xs[lo])
+
+
+def actor_loss_literal(ret, S, entropy, weight, div, cst, eta, div_scale, cst_scale, baseline=None):
+    """Eq. 5's actor as we weigh it: mean over (t, n) of w_t * (-(R_t - b_t) / S - eta * H_t), plus the
+    weighted first-step L_div and L_cst. Lists [H][N] of floats."""
+    H, N = len(ret), len(ret[0])
+    total = 0.0
+    for t in range(H):
+        for n in range(N):
+            b = 0.0 if baseline is None else baseline[t][n]
+            total += weight[t][n] * (-(ret[t][n] - b) / S - eta * entropy[t][n])
+    return total / (H * N) + div_scale * div + cst_scale * cst
+
+
+def critic_loss_literal(logits, target, slow_target, weight, bins, slow_scale):
+    """mean over (t, n) of w_t * (CE(twohot(symlog(R_t)), p_t) + slow_scale * CE(twohot(symlog(v_slow_t)), p_t)),
+    with CE(y, p) = -sum_k y_k ln p_k. logits [H][N][K], the others [H][N], bins [K]."""
+    H, N = len(target), len(target[0])
+    total = 0.0
+    for t in range(H):
+        for n in range(N):
+            logp = log_softmax_literal(logits[t][n])
+            y = twohot_literal(symlog_literal(target[t][n]), bins)
+            y_slow = twohot_literal(symlog_literal(slow_target[t][n]), bins)
+            nll = -sum(y[k] * logp[k] for k in range(len(bins)))
+            reg = -sum(y_slow[k] * logp[k] for k in range(len(bins)))
+            total += weight[t][n] * (nll + slow_scale * reg)
+    return total / (H * N)
+
+
 # ==============================================================================================
 # Shared set-up
 # ==============================================================================================
@@ -160,12 +203,60 @@ def grads_of(fn, mean, std, u):
 
 
 # ==============================================================================================
+# The closed-form Normal KL that Eq. 3 and Eq. 4 sum
+# ==============================================================================================
+
+@pytest.mark.normal_kl
+def test_normal_kl_matches_the_closed_form_literal():
+    """Elementwise KL(N(m1, s1^2) || N(m2, s2^2)) equals the closed form, computed with python floats."""
+    g = torch.Generator().manual_seed(0)
+    m1, m2 = torch.randn(4, 6, generator=g), torch.randn(4, 6, generator=g)
+    s1, s2 = torch.rand(4, 6, generator=g) + 0.1, torch.rand(4, 6, generator=g) + 0.1
+    kl = normal_kl(m1, s1, m2, s2)
+    assert kl.shape == (4, 6)
+    for i in range(4):
+        for j in range(6):
+            want = kl_normal_py(m1[i, j].item(), s1[i, j].item(), m2[i, j].item(), s2[i, j].item())
+            assert kl[i, j].item() == pytest.approx(want, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.normal_kl
+def test_normal_kl_known_values_and_torch_distributions():
+    """KL(N(0, 1) || N(1, 2^2)) = ln 2 + 2/8 - 1/2; zero for equal Normals; equal to torch.distributions."""
+    one, zero = torch.ones(()), torch.zeros(())
+    assert normal_kl(zero, one, one, 2 * one).item() == pytest.approx(math.log(2) + 2 / 8 - 0.5, rel=1e-6)
+    assert normal_kl(0.3 * one, 0.7 * one, 0.3 * one, 0.7 * one).item() == pytest.approx(0.0, abs=1e-7)
+    g = torch.Generator().manual_seed(1)
+    m1, m2 = torch.randn(50, generator=g), torch.randn(50, generator=g)
+    s1, s2 = torch.rand(50, generator=g) + 0.1, torch.rand(50, generator=g) + 0.1
+    want = torch.distributions.kl_divergence(torch.distributions.Normal(m1, s1), torch.distributions.Normal(m2, s2))
+    torch.testing.assert_close(normal_kl(m1, s1, m2, s2), want)
+    assert (normal_kl(m1, s1, m2, s2) > 0).all()
+
+
+@pytest.mark.normal_kl
+def test_normal_kl_broadcasts_and_is_differentiable():
+    """The pairwise form of Eq. 3-4: [N_c, 1, D] against [1, N_c, D] gives [N_c, N_c, D], with gradients."""
+    g = torch.Generator().manual_seed(2)
+    mean = torch.randn(3, 4, generator=g).requires_grad_(True)
+    std = (torch.rand(3, 4, generator=g) + 0.2).requires_grad_(True)
+    kl = normal_kl(mean[:, None], std[:, None], mean[None], std[None])
+    assert kl.shape == (3, 3, 4)
+    for n in range(3):
+        assert kl[n, n].abs().max().item() < 1e-6
+    kl.sum().backward()
+    assert mean.grad is not None and std.grad is not None and std.grad.abs().sum() > 0
+
+
+# ==============================================================================================
 # Eq. 3: diversity loss
 # ==============================================================================================
 
 @pytest.mark.diversity_loss
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_diversity_loss_matches_literal_triple_sum(seed):
+    """diversity_loss with 0/1 prompts is a scalar equal to the literal Eq. 3 sum over dims i and pairs
+    (n, k), averaged over the batch, for four random inputs; the value is negative."""
     mean, std, u = random_inputs(seed)
     want = diversity_literal(mean.tolist(), std.tolist(), u.tolist())
     got = diversity_loss(mean, std, u)
@@ -176,6 +267,8 @@ def test_diversity_loss_matches_literal_triple_sum(seed):
 
 @pytest.mark.diversity_loss
 def test_diversity_loss_all_selected_or_none_selected_is_zero():
+    """L_div = 0 when every candidate selects every dimension (u = 1) or none (u = 0): no
+    (selected, unselected) pair."""
     mean, std, _ = random_inputs(5)
     for u in (torch.ones_like(mean), torch.zeros_like(mean)):   # no (selected, unselected) pair anywhere
         assert diversity_loss(mean, std, u).item() == pytest.approx(0.0, abs=1e-7)
@@ -184,6 +277,8 @@ def test_diversity_loss_all_selected_or_none_selected_is_zero():
 @pytest.mark.diversity_loss
 @pytest.mark.parametrize("hard", [True, False])
 def test_diversity_loss_gradients_match_literal(hard):
+    """d L_div / d (mean, std, u) equal autograd of the literal Eq. 3 (I(u=1) read as u, I(u=0) as 1 - u,
+    second KL argument detached), for 0/1 u and for soft u in (0, 1), where the values match too."""
     mean, std, u = random_inputs(7)
     if not hard:   # a soft u in (0, 1): the indicator read as u (see diversity_loss)
         u = torch.rand(u.shape, generator=torch.Generator().manual_seed(8))
@@ -213,6 +308,8 @@ def test_diversity_loss_second_kl_argument_carries_no_gradient():
 @pytest.mark.diversity_loss
 @pytest.mark.straight_through
 def test_diversity_loss_gradient_reaches_straight_through_u():
+    """With u = straight_through_bernoulli(p), L_div back-propagates into p, and d L_div / d p equals the
+    literal d L_div / d u at the sampled 0/1 u."""
     mean, std, _ = random_inputs(11)
     p = torch.rand(mean.shape, generator=torch.Generator().manual_seed(12)).requires_grad_(True)
     u = straight_through_bernoulli(p, torch.Generator().manual_seed(13))
@@ -231,6 +328,8 @@ def test_diversity_loss_gradient_reaches_straight_through_u():
 @pytest.mark.consistency_loss
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_consistency_loss_matches_literal_triple_sum(seed):
+    """consistency_loss with 0/1 prompts is a scalar equal to the literal Eq. 4 sum over dims j and pairs
+    (n, k), averaged over the batch, for four random inputs; the value is positive."""
     mean, std, u = random_inputs(seed)
     want = consistency_literal(mean.tolist(), std.tolist(), u.tolist())
     got = consistency_loss(mean, std, u)
@@ -241,6 +340,8 @@ def test_consistency_loss_matches_literal_triple_sum(seed):
 
 @pytest.mark.consistency_loss
 def test_consistency_loss_n_equals_k_pairs_contribute_zero():
+    """L_cst = 0 when every pair is KL(p || p): one candidate with nothing selected, or two identical
+    candidates."""
     mean, std, _ = random_inputs(4, N_c=1)
     # one candidate, nothing selected: only n == k pairs, KL(p || p) = 0
     assert consistency_loss(mean, std, torch.zeros_like(mean)).item() == pytest.approx(0.0, abs=1e-6)
@@ -251,6 +352,8 @@ def test_consistency_loss_n_equals_k_pairs_contribute_zero():
 
 @pytest.mark.consistency_loss
 def test_consistency_loss_only_dims_unselected_by_both_count():
+    """Only dims that both candidates leave unselected count in L_cst: mean / std on the other dims neither
+    change the value nor get a gradient, while changing such a dim changes it."""
     mean, std, u = random_inputs(9, N_c=2, B=2, D=4)
     u[:] = 0.0
     u[0, :, 1] = 1.0   # dim 1: selected by candidate 0 -> no pair where both are unselected
@@ -275,6 +378,8 @@ def test_consistency_loss_only_dims_unselected_by_both_count():
 @pytest.mark.consistency_loss
 @pytest.mark.parametrize("hard", [True, False])
 def test_consistency_loss_gradients_match_literal(hard):
+    """d L_cst / d (mean, std, u) equal autograd of the literal Eq. 4 (I(u=0) read as 1 - u, second KL
+    argument detached), for 0/1 u and for soft u in (0, 1), where the values match too."""
     mean, std, u = random_inputs(17)
     if not hard:
         u = torch.rand(u.shape, generator=torch.Generator().manual_seed(18))
@@ -290,6 +395,8 @@ def test_consistency_loss_gradients_match_literal(hard):
 @pytest.mark.consistency_loss
 @pytest.mark.straight_through
 def test_consistency_loss_gradient_reaches_straight_through_u():
+    """With u = straight_through_bernoulli(p), L_cst back-propagates into p, and d L_cst / d p equals the
+    literal d L_cst / d u at the sampled 0/1 u."""
     mean, std, _ = random_inputs(21)
     p = torch.rand(mean.shape, generator=torch.Generator().manual_seed(22)).requires_grad_(True)
     u = straight_through_bernoulli(p, torch.Generator().manual_seed(23))
@@ -317,6 +424,8 @@ def lambda_inputs(H=6, B=3, seed=0):
 @pytest.mark.lambda_return
 @pytest.mark.parametrize("lam", [0.95, 0.5, 0.0, 1.0])
 def test_lambda_return_matches_literal_recursion(lam):
+    """lambda_return [H, B] equals the literal recursion R_t = r_t + gamma c_t ((1 - lam) v_{t+1} + lam
+    R_{t+1}), R_H = v_H, for lam = 0.95, 0.5, 0 and 1, with episode ends (c = 0)."""
     reward, value, cont = lambda_inputs()
     gamma = 0.9
     got = lambda_return(reward, value, cont, gamma, lam)
@@ -327,6 +436,8 @@ def test_lambda_return_matches_literal_recursion(lam):
 
 @pytest.mark.lambda_return
 def test_lambda_return_lam1_is_discounted_monte_carlo_with_bootstrap():
+    """With lam = 1, R_t = sum_{j>=t} (prod_{t<=m<j} gamma c_m) r_j + (prod_{m>=t} gamma c_m) v_H, the
+    discounted reward sum bootstrapped with the last value."""
     reward, value, cont = lambda_inputs(seed=1)
     got = lambda_return(reward, value, cont, 0.97, 1.0)
     want = torch.tensor(monte_carlo_literal(reward.tolist(), value.tolist(), cont.tolist(), 0.97))
@@ -335,6 +446,7 @@ def test_lambda_return_lam1_is_discounted_monte_carlo_with_bootstrap():
 
 @pytest.mark.lambda_return
 def test_lambda_return_lam0_is_one_step_td():
+    """With lam = 0, R_t is the one-step TD target r_t + gamma c_t v_{t+1}, for every t and b."""
     reward, value, cont = lambda_inputs(seed=2)
     got = lambda_return(reward, value, cont, 0.8, 0.0)
     H, B = reward.shape
@@ -346,6 +458,8 @@ def test_lambda_return_lam0_is_one_step_td():
 
 @pytest.mark.lambda_return
 def test_lambda_return_episode_end_cuts_the_future():
+    """An episode end c_t = 0 gives R_t = r_t, and the rewards and values after step t get no gradient from
+    R_0 (the rewards up to step t do)."""
     reward, value, cont = lambda_inputs(seed=3)
     got = lambda_return(reward, value, cont, 0.9, 0.95)
     assert got[2, 1].item() == pytest.approx(reward[2, 1].item(), abs=1e-6)   # c = 0: R_t = r_t
@@ -373,11 +487,137 @@ def test_lambda_return_is_differentiable_in_reward_and_value():
 
 
 # ==============================================================================================
+# Eq. 5: the actor loss (with the entropy and the return normalisation) and the critic loss
+# ==============================================================================================
+
+@pytest.mark.actor_loss
+@pytest.mark.parametrize("with_baseline", [False, True])
+def test_actor_loss_matches_the_literal_weighted_mean(with_baseline):
+    """actor_loss = mean_{t,n} w_t (-(R_t - b_t) / S - eta H_t) + div_scale L_div + cst_scale L_cst, literally."""
+    g = torch.Generator().manual_seed(0)
+    H, N = 4, 5
+    ret, ent = torch.randn(H, N, generator=g) * 10, torch.randn(H, N, generator=g)
+    weight, base = torch.rand(H, N, generator=g), torch.randn(H, N, generator=g) * 10
+    div, cst = torch.tensor(-0.7), torch.tensor(0.3)
+    got = actor_loss(ret, torch.tensor(3.5), ent, weight, div, cst, eta=0.2, div_scale=0.5, cst_scale=2.0,
+                     baseline=base if with_baseline else None)
+    want = actor_loss_literal(ret.tolist(), 3.5, ent.tolist(), weight.tolist(), -0.7, 0.3, 0.2, 0.5, 2.0,
+                              base.tolist() if with_baseline else None)
+    assert got.shape == () and got.item() == pytest.approx(want, rel=1e-5)
+
+
+@pytest.mark.actor_loss
+def test_actor_loss_gradients_follow_the_return_and_the_entropy():
+    """d L / d R_t = -w_t / (S H N) (the return is maximised), d L / d H_t = -eta w_t / (H N)."""
+    g = torch.Generator().manual_seed(1)
+    H, N, S, eta = 3, 4, 2.0, 0.1
+    ret = torch.randn(H, N, generator=g).requires_grad_(True)
+    ent = torch.randn(H, N, generator=g).requires_grad_(True)
+    weight = torch.rand(H, N, generator=g)
+    actor_loss(ret, torch.tensor(S), ent, weight, torch.zeros(()), torch.zeros(()), eta).backward()
+    torch.testing.assert_close(ret.grad, -weight / (S * H * N))
+    torch.testing.assert_close(ent.grad, -eta * weight / (H * N))
+
+
+@pytest.mark.actor_loss
+def test_normal_entropy_matches_literal():
+    """H = sum_i (ln std_i + 1/2 ln(2 pi e)), the entropy of a diagonal Normal, per row."""
+    std = torch.rand(6, 4, generator=torch.Generator().manual_seed(2)) + 0.1
+    got = normal_entropy(std)
+    assert got.shape == (6,)
+    for b in range(6):
+        want = sum(math.log(s) + 0.5 * math.log(2 * math.pi * math.e) for s in std[b].tolist())
+        assert got[b].item() == pytest.approx(want, rel=1e-5)
+    want = torch.distributions.Normal(torch.zeros(6, 4), std).entropy().sum(-1)
+    torch.testing.assert_close(got, want)
+
+
+@pytest.mark.actor_loss
+def test_return_norm_is_an_ema_of_the_5th_and_95th_percentiles():
+    """lo, hi: EMAs (from 0) of the 5th and 95th percentiles of the returns; S = max(1, hi - lo)."""
+    norm = ReturnNorm(decay=0.9)
+    assert norm.scale().item() == 1.0                                     # hi - lo = 0 at the start
+    g = torch.Generator().manual_seed(3)
+    lo = hi = 0.0
+    for spread in (40.0, 0.5, 60.0):
+        ret = torch.randn(7, 9, generator=g) * spread
+        norm.update(ret.requires_grad_(True))
+        values = ret.flatten().tolist()
+        lo = 0.9 * lo + 0.1 * percentile_literal(values, 0.05)
+        hi = 0.9 * hi + 0.1 * percentile_literal(values, 0.95)
+        assert norm.lo.item() == pytest.approx(lo, rel=1e-4, abs=1e-5)
+        assert norm.hi.item() == pytest.approx(hi, rel=1e-4, abs=1e-5)
+        assert norm.scale().item() == pytest.approx(max(1.0, hi - lo), rel=1e-4)
+        assert not norm.lo.requires_grad and not norm.hi.requires_grad
+    small = ReturnNorm(decay=0.0)
+    small.update(torch.linspace(0.0, 0.5, 20))
+    assert small.scale().item() == 1.0                                    # a spread below 1 is not blown up
+
+
+@pytest.mark.critic_loss
+def test_critic_loss_matches_the_literal_two_hot_cross_entropy():
+    """critic_loss = mean_{t,n} w_t (CE(twohot(symlog(R_t)), p_t) + c CE(twohot(symlog(v_slow_t)), p_t)), literally."""
+    g = torch.Generator().manual_seed(4)
+    H, N, K = 3, 4, 255
+    bins = torch.linspace(-20.0, 20.0, K)
+    logits = torch.randn(H, N, K, generator=g)
+    target = torch.randn(H, N, generator=g) * 30                         # returns well beyond 1
+    slow = torch.randn(H, N, generator=g) * 30
+    weight = torch.rand(H, N, generator=g)
+    got = critic_loss(logits, target, slow, weight, bins, slow_scale=0.7)
+    want = critic_loss_literal(logits.tolist(), target.tolist(), slow.tolist(), weight.tolist(), bins.tolist(), 0.7)
+    assert got.shape == () and got.item() == pytest.approx(want, rel=1e-5)
+
+
+@pytest.mark.critic_loss
+def test_critic_loss_trains_the_critic_only_and_pulls_it_to_the_return():
+    """The targets are constants (sg): no gradient reaches R or v_slow; a gradient step on the logits
+    moves the critic's mean value towards R."""
+    g = torch.Generator().manual_seed(5)
+    bins = torch.linspace(-20.0, 20.0, 255)
+    logits = torch.zeros(2, 3, 255, requires_grad=True)                  # value 0 everywhere
+    target = torch.full((2, 3), 12.0, requires_grad=True)
+    slow = torch.randn(2, 3, generator=g).requires_grad_(True)
+    critic_loss(logits, target, slow, torch.ones(2, 3), bins, slow_scale=0.0).backward()
+    assert target.grad is None and slow.grad is None
+    with torch.no_grad():
+        moved = logits - 100.0 * logits.grad
+        value = (moved.softmax(-1) * bins).sum(-1)                        # in symlog space
+    assert (value > 0.5).all() and (value < symlog_literal(12.0) + 1e-4).all()
+
+
+@pytest.mark.critic_loss
+def test_update_trains_the_critic_on_what_it_imagined():
+    """Focus.update's critic loss is the two-hot cross-entropy of the critic before the step against
+    sg(V^lambda) and the slow critic, weighted by the imagination weights (checked literally)."""
+    cfg = small_cfg(slow_critic_scale=0.5)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    critic_before, slow_before = copy.deepcopy(agent.critic), copy.deepcopy(agent.slow_critic)
+    seen = {}
+    real_imagine = agent.imagine
+    agent.imagine = lambda wm_, start, gen=None: seen.setdefault("traj", real_imagine(wm_, start, gen))
+    metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
+    traj = seen["traj"]
+    with torch.no_grad():
+        feat = traj["feat"][:-1]
+        ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)
+        logits = critic_before.logits(feat)
+        slow = slow_before.mean(feat)
+        weight = imagination_weights(traj["cont"], cfg.gamma)
+    want = critic_loss_literal(logits.tolist(), ret.tolist(), slow.tolist(), weight.tolist(),
+                               agent.critic.bins.tolist(), 0.5)
+    assert metrics["critic_loss"] == pytest.approx(want, rel=1e-4)
+
+
+# ==============================================================================================
 # select_best (Algorithm 1 line 14) and take
 # ==============================================================================================
 
 @pytest.mark.select_best
 def test_select_best_picks_argmax_and_is_not_differentiated():
+    """select_best of [N_c, B] values is the integer index [B] of each trajectory's highest-value candidate,
+    with no autograd graph."""
     values = torch.tensor([[0.1, 5.0, -1.0, 0.2],
                            [0.3, 2.0, -2.0, 0.1],
                            [0.2, 1.0, -0.5, 0.9]], requires_grad=True)   # [N_c=3, B=4]
@@ -406,8 +646,11 @@ def test_take_gathers_candidate_per_trajectory():
     assert torch.equal(v.grad, want)
 
 
+@pytest.mark.imagine
 @pytest.mark.select_best
 def test_imagination_keeps_the_candidate_with_highest_value():
+    """imagine evaluates the N_c candidates [N_c, N] once per step and keeps, as s_{t+1} and its value, the
+    candidate with the highest v(s^n) (not always candidate 0)."""
     cfg = small_cfg(horizon=3)
     wm, agent, post = make_models(cfg)
     with torch.no_grad():   # a critic whose values differ between states (its output layer starts at 0)
@@ -439,6 +682,8 @@ def test_imagination_keeps_the_candidate_with_highest_value():
 
 @pytest.mark.straight_through
 def test_straight_through_bernoulli_values_gradient_and_frequency():
+    """u = straight_through_bernoulli(p) has p's shape, values 0 or 1 (up to rounding) and d u / d p = 1, and
+    over 20000 draws each entry is 1 with frequency p (within 4 standard errors)."""
     p = torch.tensor([0.05, 0.3, 0.5, 0.7, 0.95])
     M = 20000
     probs = p.repeat(M, 1).requires_grad_(True)                      # [M, 5]
@@ -457,6 +702,7 @@ def test_straight_through_bernoulli_values_gradient_and_frequency():
 
 @pytest.mark.straight_through
 def test_straight_through_bernoulli_generator_repeatable():
+    """The same generator seed gives the same prompts; another seed gives different ones."""
     probs = torch.full((64, 7), 0.5)
     a = straight_through_bernoulli(probs, torch.Generator().manual_seed(3))
     b = straight_through_bernoulli(probs, torch.Generator().manual_seed(3))
@@ -465,8 +711,11 @@ def test_straight_through_bernoulli_generator_repeatable():
     assert not torch.equal(a, c)
 
 
+@pytest.mark.preference_policy
 @pytest.mark.straight_through
 def test_preference_policy_sample_expands_units_to_action_dims():
+    """PreferencePolicy.sample: probs = sigmoid(logits(s)) per unit, 0/1 u_units (both occur), each action dim
+    of unit j equal to u_units[j], and a gradient from u into pi_phi1's network."""
     cfg = small_cfg()
     units = [[0, 1], [2], [3, 4, 5]]
     F = 20
@@ -487,7 +736,10 @@ def test_preference_policy_sample_expands_units_to_action_dims():
     assert pref.net[0].weight.grad is not None and pref.net[0].weight.grad.abs().sum() > 0
 
 
+@pytest.mark.preference_policy
 def test_gumbel_topk_selects_exactly_k_units():
+    """With prompt="gumbel_topk", every prompt selects exactly k = ceil(topk_frac * U) units, 0/1 in value
+    (up to rounding), for topk_frac = 0.25, 0.1 and 0.5."""
     U = 10
     units = [[i] for i in range(U)]
     for frac in (0.25, 0.1, 0.5):
@@ -514,7 +766,10 @@ def test_gumbel_topk_with_k1_samples_the_softmax():
     assert ((freq - p).abs() < 4 * se).all(), (freq, p)
 
 
+@pytest.mark.preference_policy
 def test_prior_logits_shift_selection_frequency():
+    """prior_logits add to the unit logits: +4 raises a unit's probability (selected > 90% of the time), -4
+    lowers it (< 10%), compared with the same network without priors; a zero prior changes nothing."""
     cfg = small_cfg()
     feat_dim = 20
     feat = torch.randn(4000, feat_dim, generator=torch.Generator().manual_seed(1))
@@ -530,11 +785,155 @@ def test_prior_logits_shift_selection_frequency():
     assert (probs[:, 0] > plain_probs[:, 0]).all() and (probs[:, 1] < plain_probs[:, 1]).all()
 
 
+@pytest.mark.preference_policy
+def test_n_prompts_per_state_share_one_distribution_and_one_network_call():
+    """sample(feat, n=N_c): N_c prompts per state from one pi_phi1(s), the network run once, and each
+    prompt's units selected with the Bernoulli probabilities of its state."""
+    cfg = small_cfg()
+    units = [[0], [1, 2], [3]]
+    torch.manual_seed(0)
+    pref = PreferencePolicy(20, units, 4, cfg)
+    with torch.no_grad():
+        pref.net[-1].weight.mul_(5.0)                                   # probabilities away from 1/2
+    calls = []
+    pref.net.register_forward_hook(lambda module, inp, out: calls.append(inp[0].shape))
+    feat = torch.randn(6, 20, generator=torch.Generator().manual_seed(1))
+    N_c, M = 4, 3000
+    u, u_units, probs = pref.sample(feat.repeat(M, 1), torch.Generator().manual_seed(2), n=N_c)
+    assert calls == [(6 * M, 20)]                                        # once, on the states only
+    assert u.shape == (N_c, 6 * M, 4) and u_units.shape == probs.shape == (N_c, 6 * M, 3)
+    want = torch.sigmoid(pref.logits(feat))                              # [6, U]
+    for n in range(N_c):
+        torch.testing.assert_close(probs[n], want.repeat(M, 1))
+        torch.testing.assert_close(u[n, :, 1], u_units[n, :, 1])
+        torch.testing.assert_close(u[n, :, 2], u_units[n, :, 1])         # unit 1 owns dims 1 and 2
+    freq = u_units.detach().round().unflatten(1, (M, 6)).mean((0, 1))    # [6, U] over N_c * M draws
+    se = (want * (1 - want) / (N_c * M)).sqrt()
+    assert ((freq - want).abs() < 5 * se + 1e-3).all(), (freq, want)
+    assert not torch.equal(u_units[0], u_units[1])                       # the N_c prompts are drawn apart
+
+
+@pytest.mark.preference_policy
+@pytest.mark.parametrize("use_prompt", [True, False])
+def test_interaction_policy_distribution_matches_literal(use_prompt):
+    """pi_phi2(a | s, u): mean = tanh(m), std = 0.9 sigmoid(r + 2) + 0.1 of the network's two halves,
+    on concat(s, u); without prompts the network sees s alone."""
+    cfg = small_cfg()
+    torch.manual_seed(0)
+    pi = InteractionPolicy(7, 3, cfg, use_prompt=use_prompt)
+    g = torch.Generator().manual_seed(1)
+    feat = torch.randn(5, 7, generator=g) * 3
+    u = (torch.rand(5, 3, generator=g) < 0.5).float() if use_prompt else None
+    mean, std = pi(feat, u)
+    assert mean.shape == std.shape == (5, 3)
+    with torch.no_grad():
+        raw = pi.net(torch.cat([feat, u], -1) if use_prompt else feat).tolist()   # [5, 6]
+    for b in range(5):
+        for i in range(3):
+            m, r = raw[b][i], raw[b][3 + i]
+            assert mean[b, i].item() == pytest.approx(math.tanh(m), rel=1e-5, abs=1e-6)
+            assert std[b, i].item() == pytest.approx(0.9 / (1 + math.exp(-(r + 2))) + 0.1, rel=1e-5)
+    assert ((std >= 0.1) & (std <= 1.0)).all()
+    if use_prompt:   # the prompt is an input: another prompt, another distribution
+        other, _ = pi(feat, 1 - u)
+        assert (other - mean).abs().max() > 1e-4
+
+
+# ==============================================================================================
+# Algorithm 1 lines 8-15, literally: one start state, one candidate at a time
+# ==============================================================================================
+
+def alternating_prompts(probs, generator=None):
+    """A deterministic stand-in for straight_through_bernoulli in imagination ([N_c, N, U] probs):
+    candidate n selects unit j when n + j is even, with the same straight-through gradient."""
+    n = torch.arange(probs.shape[0])[:, None, None]
+    j = torch.arange(probs.shape[-1])[None, None, :]
+    hard = ((n + j) % 2 == 0).to(probs.dtype).expand(probs.shape)
+    return hard + (probs - probs.detach())
+
+
+def imagine_literal(agent, wm, start, units, action_dim):
+    """Algorithm 1 lines 9-15 with python loops over start states b, steps t and candidates n, with
+    deterministic samples (prompts as alternating_prompts, a = the policy's mean, z = the prior's mode).
+    Returns per-step lists of the kept feat, value, reward, cont and u."""
+    N_c, H = agent.n_c, agent.cfg.horizon
+    rows = []
+    for b in range(start["deter"].shape[0]):
+        state = {k: v[b:b + 1] for k, v in start.items()}                 # [1, ...]
+        feats, values, rewards, conts, prompts = [wm.rssm.feat(state)[0]], [agent.value(wm.rssm.feat(state))[0]], [], [], []
+        for t in range(H):
+            best = None
+            for n in range(N_c):
+                u = torch.zeros(1, action_dim)
+                for j, dims in enumerate(units):
+                    if (n + j) % 2 == 0:
+                        u[0, dims] = 1.0
+                mean, _ = agent.policy(wm.rssm.feat(state), u)              # a = mean (deterministic)
+                nxt = wm.rssm.imagine_step(state, mean)                      # [1, ...]
+                v = agent.value(wm.rssm.feat(nxt))[0].item()
+                if best is None or v > best[0]:                              # line 14: the highest value
+                    best = (v, nxt, u)
+            _, state, u = best
+            feats.append(wm.rssm.feat(state)[0])
+            values.append(agent.value(wm.rssm.feat(state))[0])
+            rewards.append(wm.reward.mean(wm.rssm.feat(state))[0])
+            conts.append(wm.cont_prob(wm.rssm.feat(state))[0])
+            prompts.append(u[0])
+        rows.append((feats, values, rewards, conts, prompts))
+    stack = lambda i: torch.stack([torch.stack(r[i]) for r in rows], 1)     # [steps, N, ...]
+    return {"feat": stack(0), "value": stack(1), "reward": stack(2), "cont": stack(3), "u": stack(4)}
+
+
+@pytest.mark.imagine
+def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
+    """With deterministic samples, imagine's batched rollout (N_c candidates of N starts in one call)
+    keeps, step by step, the same states, values, rewards, continues and prompts as a loop over each
+    start and each candidate; L_div / L_cst of step 0 are Eq. 3-4 of the N_c first actions."""
+    monkeypatch.setattr(RSSM, "_sample", mode_sample)
+    monkeypatch.setattr(focus, "straight_through_bernoulli", alternating_prompts)
+    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None: mean)
+    units = [[0], [1, 2]]
+    cfg = small_cfg(horizon=3, n_c=3)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    agent = Focus(wm.rssm.feat_dim, ACTION_DIM, units, cfg)
+    randomise_heads(wm, agent)
+    with torch.no_grad():
+        agent.actor.net[-1].weight.mul_(3.0)                                # actions that differ
+        post, _ = wm.rssm.observe(wm.embed(torch.randn(2, 4, OBS_DIM, generator=torch.Generator().manual_seed(1))),
+                                  torch.rand(2, 4, ACTION_DIM, generator=torch.Generator().manual_seed(2)) * 2 - 1,
+                                  torch.tensor([[True, False, False, False]] * 2))
+        start = flat_start(post)                                             # N = 8
+        traj = agent.imagine(wm, start, torch.Generator().manual_seed(3))
+        want = imagine_literal(agent, wm, start, units, ACTION_DIM)
+    for key in ("feat", "value", "reward", "cont", "u"):
+        torch.testing.assert_close(traj[key], want[key], rtol=1e-5, atol=1e-5, msg=key)
+    assert (want["u"][:, :, 0] == 0).any() and (want["u"][:, :, 0] == 1).any()   # not always candidate 0
+    first = traj["first"]
+    N = start["deter"].shape[0]
+    with torch.no_grad():
+        for n in range(cfg.n_c):                                             # step 0, candidate by candidate
+            u = want["u"].new_zeros(N, ACTION_DIM)
+            for j, dims in enumerate(units):
+                if (n + j) % 2 == 0:
+                    u[:, dims] = 1.0
+            mean, std = agent.policy(wm.rssm.feat(start), u)
+            torch.testing.assert_close(first["mean"][n], mean)
+            torch.testing.assert_close(first["u"][n], u)
+    lists = [x.tolist() for x in (first["mean"], first["std"], first["u"])]
+    norm = cfg.n_c * cfg.n_c * ACTION_DIM
+    assert traj["div"].item() == pytest.approx(diversity_literal(*lists) / norm, rel=1e-4, abs=1e-6)
+    assert traj["cst"].item() == pytest.approx(consistency_literal(*lists) / norm, rel=1e-4, abs=1e-6)
+
+
 # ==============================================================================================
 # The agent: preference off, imagination shapes, gradient flow, learning, determinism
 # ==============================================================================================
 
+@pytest.mark.imagine
 def test_preference_off_is_a_flat_actor():
+    """With preference="off": N_c = 1, no prompts (u is None), L_div = L_cst = 0, the usual shapes and finite
+    metrics without pref_freq; the update trains the actor and leaves the preference policy untouched."""
     cfg = small_cfg(preference="off")
     wm, agent, post = make_models(cfg)
     assert agent.n_c == 1
@@ -559,7 +958,10 @@ def test_preference_off_is_a_flat_actor():
     assert any(not torch.equal(v, agent.actor.state_dict()[k]) for k, v in actor_before.items())
 
 
+@pytest.mark.imagine
 def test_imagination_shapes_with_four_candidates():
+    """imagine with N_c = 4: trajectory and step-0 [N_c, N, ...] shapes, detached 0/1 chosen prompts,
+    s_0 = the start state, L_div <= 0 <= L_cst, and states and rewards that keep the actor's graph."""
     cfg = small_cfg(n_c=4)
     wm, agent, post = make_models(cfg)
     start = flat_start(post)
@@ -659,6 +1061,7 @@ def test_return_alone_reaches_the_preference_policy():
     assert sum(g.abs().sum() for g in snap["pref"] if g is not None) > 1e-6
 
 
+@pytest.mark.actor_loss
 def test_entropy_term_does_not_reach_phi1_through_u():
     # H(a_t | s_t, sg(u_t)): with H = 1 the only state of the entropy term is the (detached) start
     # state, and with zero reward/critic output layers and no L_div / L_cst, phi1 can only get a
@@ -716,7 +1119,10 @@ def test_learns_a_toy_latent_problem():
             assert (mean.mean(0) > 0.5).all(), mean.mean(0)
 
 
+@pytest.mark.imagine
 def test_update_is_deterministic_under_a_generator():
+    """Three updates under the same generator seed give identical metrics and weights whatever the global RNG;
+    another generator seed gives another update."""
     cfg = small_cfg(imag_starts=12)
     runs = []
     for scramble in (0, 12345):
@@ -736,6 +1142,7 @@ def test_update_is_deterministic_under_a_generator():
 # Fixes of the learning issue: sg(s) as policy input, L_div / L_cst per pair and dimension
 # ==============================================================================================
 
+@pytest.mark.imagine
 def test_policy_inputs_are_detached_in_imagination():
     # DreamerV3's actor(sg(s)): the imagined states carry the graph of the dynamics (the return is
     # back-propagated through them), but neither policy sees that graph through its input.
@@ -751,6 +1158,7 @@ def test_policy_inputs_are_detached_in_imagination():
     assert not any(grad for _, grad in seen), seen
 
 
+@pytest.mark.imagine
 def test_return_reaches_earlier_actions_through_the_dynamics_only():
     # s_2 = f(s_1, a_1), a_1 = pi(s_1), s_1 = f(s_0, a_0). With sg(s_1) as the policy's input, the
     # actor's gradient of s_2 has no term d pi / d s_1 * d s_1 / d theta: it is the same gradient
@@ -807,8 +1215,11 @@ def test_mean_normalised_terms_are_bounded_by_the_largest_per_dimension_kl():
     assert -kl_max <= div.item() <= 0 <= cst.item() <= kl_max
 
 
+@pytest.mark.imagine
 @pytest.mark.parametrize("norm", ["mean", "sum"])
 def test_imagination_uses_the_chosen_div_cst_normalisation(norm):
+    """imagine's L_div and L_cst are Eq. 3-4 of its step-0 (mean, std, u), divided by N_c^2 D with
+    div_cst_norm="mean" and not divided with "sum"."""
     cfg = small_cfg(div_cst_norm=norm)
     wm, agent, post = make_models(cfg)
     traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
@@ -832,6 +1243,7 @@ def test_imagination_weights_are_the_discounted_survival_probabilities():
     assert not w.requires_grad                                            # constants in the losses
 
 
+@pytest.mark.actor_loss
 @pytest.mark.parametrize("baseline", [False, True])
 def test_actor_loss_with_and_without_the_critic_baseline(baseline):
     # with eta = 0 and no L_div / L_cst the actor loss is mean_t,n w_t * -(V^lambda_t - [v(s_t)]) / S:
@@ -852,6 +1264,7 @@ def test_actor_loss_with_and_without_the_critic_baseline(baseline):
     assert (traj["value"][1:-1] != 0).any()                              # the baseline is not zero here
 
 
+@pytest.mark.rssm_step
 def test_imagining_n_c_actions_from_one_shared_state_equals_repeating_the_state():
     # imagine_step(state [N], action [N_c, N]) broadcasts the shared state (W_h h computed once in the
     # GRU); it must give what the same step gives on the state repeated N_c times, sample for sample

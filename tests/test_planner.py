@@ -145,6 +145,8 @@ def softmax_py(xs):
 @pytest.mark.smc_log_weights
 @pytest.mark.parametrize("L,N,seed", [(5, 7, 0), (1, 3, 1), (8, 2, 2)])
 def test_smc_log_weights_matches_literal(L, N, seed):
+    """smc_log_weights [N] equals the literal Eq. 6, log prod_h exp(r_{h,n} + gamma v_{h+1,n} - v_{h,n}) from
+    w = 1, for several horizons L and particle counts N."""
     g = torch.Generator().manual_seed(seed)
     rewards = torch.randn(L, N, generator=g) * 0.5
     values = torch.randn(L + 1, N, generator=g) * 0.5
@@ -156,6 +158,8 @@ def test_smc_log_weights_matches_literal(L, N, seed):
 
 @pytest.mark.smc_log_weights
 def test_smc_log_weights_one_step_is_the_advantage_and_differs_from_discounted_sum():
+    """One step gives the advantage r_0 + gamma v_1 - v_0; two steps give the plain sum of the two advantages,
+    each with gamma (not gamma^h)."""
     rewards = torch.tensor([[1.0], [2.0]])
     values = torch.tensor([[0.5], [1.0], [3.0]])
     # A_0 = 1 + 0.5 * 1 - 0.5 = 1, A_1 = 2 + 0.5 * 3 - 1 = 2.5 (gamma, not gamma^h, as in Eq. 6)
@@ -169,6 +173,8 @@ def test_smc_log_weights_one_step_is_the_advantage_and_differs_from_discounted_s
 
 @pytest.mark.smc_planning
 def test_smc_toy_log_weights_and_first_action():
+    """On the toy model every particle's log-weight is its prompt's known Eq. 6 sum; the returned prompt is
+    the chosen particle's, and the action is the first action that particle executed."""
     wm, agent, cfg = smc_toy(fixed_prompts)
     action, info = SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(0))
     want = [toy_log_weight(u, cfg.plan_horizon) for u in PROMPTS.tolist()]
@@ -182,6 +188,8 @@ def test_smc_toy_log_weights_and_first_action():
 
 @pytest.mark.smc_planning
 def test_smc_prompt_sampled_once_and_fixed_over_the_horizon():
+    """SMC draws the N_p prompts once per call and passes the same prompts to pi_phi2 at each of the L steps;
+    every particle starts at s_t."""
     wm, agent, cfg = smc_toy(fixed_prompts, plan_horizon=5)
     SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(0))
     assert agent.prompt_calls == 1                                      # line 22: once per step
@@ -194,6 +202,8 @@ def test_smc_prompt_sampled_once_and_fixed_over_the_horizon():
 
 @pytest.mark.smc_planning
 def test_smc_chooses_particles_with_softmax_probability_fixed_prompts():
+    """Over 2000 calls, particle n is chosen with probability softmax(log w)_n of the known toy log-weights
+    (within 4 standard errors)."""
     wm, agent, cfg = smc_toy(fixed_prompts)
     plan = SMCPlanner(wm, agent, cfg)
     p = softmax_py([toy_log_weight(u, cfg.plan_horizon) for u in PROMPTS.tolist()])
@@ -236,6 +246,8 @@ def test_smc_best_prompt_frequency_random_prompts():
 
 @pytest.mark.smc_planning
 def test_smc_loglik_option_adds_policy_log_likelihood():
+    """With smc_loglik the log-weights grow by sum_h log N(a_h; mean, std) of pi_phi2 for each particle's
+    actions, which are the same as without the option under the same generator."""
     def policy(feat, u):
         return 0.2 * u - 0.1, torch.full_like(u, 0.3)
     logws, records = [], []
@@ -263,6 +275,8 @@ def test_smc_loglik_option_adds_policy_log_likelihood():
 
 @pytest.mark.smc_planning
 def test_smc_resample_option_keeps_prompts_with_their_particles():
+    """With smc_resample, resampled particles keep their own prompts, 1 <= ESS <= N_p, the action is the
+    chosen particle's ancestor's first action, and the final log-weights are the last step's advantages."""
     wm, agent, cfg = smc_toy(fixed_prompts, smc_resample=True, plan_horizon=4)
     action, info = SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(3))
     assert info["log_weights"].shape == (8,) and 0 <= int(info["index"]) < 8
@@ -391,6 +405,8 @@ def assert_same(a, b):
 @pytest.mark.parametrize("options", [{}, {"smc_resample": True}, {"smc_loglik": True},
                                      {"smc_resample": True, "smc_loglik": True}])
 def test_smc_real_models_info_shapes_and_determinism(options):
+    """With the real models, for each option set: repeatable under a generator, action [D] in [-1, 1], info
+    shapes and ranges (log_weights, index, ess, 0/1 prompt, probs); other seeds, other weights."""
     cfg, wm, agent, state = real_models(**options)
     plan = make_planner(dataclasses.replace(cfg, planner="smc"), wm, agent)
     assert isinstance(plan, SMCPlanner)
@@ -412,6 +428,8 @@ def test_smc_real_models_info_shapes_and_determinism(options):
 
 @pytest.mark.smc_planning
 def test_smc_real_models_preference_off():
+    """With preference="off", SMC returns an action [D] in [-1, 1] and N_p log-weights, and info has no
+    prompt."""
     cfg, wm, agent, state = real_models(preference="off")
     action, info = SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))
     assert action.shape == (ACTION_DIM,) and action.abs().max() <= 1.0

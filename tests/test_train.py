@@ -47,7 +47,10 @@ def finished_run(tmp_path_factory):
     return run(tmp_path_factory.mktemp("finished"), "--steps", "400", "--prefill", "200")
 
 
+@pytest.mark.end_to_end
 def test_run_writes_every_output(finished_run):
+    """A whole run (world model, imagination, actor and critic, SMC acting, evaluation) writes its
+    config, metrics with every loss, value calibration, checkpoint, plots and evaluation video."""
     d = finished_run
     cfg = load_config(d / "config.json")
     assert cfg.steps == 400 and cfg.task == "cartpole_balance" and cfg.logdir == str(d)
@@ -80,7 +83,9 @@ def test_updates_follow_train_ratio(finished_run):
     assert metrics(finished_run)[-1]["step"] == 100
 
 
+@pytest.mark.end_to_end
 def test_eval_of_a_saved_run(finished_run, capsys):
+    """`train.py --eval RUN` loads the checkpoint of a finished run, evaluates it and writes eval.json."""
     os.remove(finished_run / "videos" / "eval.mp4")
     result = train.main(["--eval", str(finished_run)])
     assert set(result) >= {"eval_return_mean", "eval_return_std", "eval_returns"}

@@ -116,6 +116,8 @@ SCALARS = [0.0, -0.0, 1e-7, -1e-7, 0.3, -0.3, 1.0, -1.0, 2.5, -2.5, 17.0, -17.0,
 
 @pytest.mark.symlog_twohot
 def test_symlog_matches_literal():
+    """symlog(x) = sign(x) ln(1 + |x|) matches the literal in float64 and float32 for x from 0 to +-1e6;
+    symlog(0) = 0."""
     got = symlog(torch.tensor(SCALARS, dtype=torch.float64)).tolist()
     for x, y in zip(SCALARS, got):
         assert math.isclose(y, symlog_literal(x), rel_tol=1e-12, abs_tol=1e-300), x
@@ -127,6 +129,7 @@ def test_symlog_matches_literal():
 
 @pytest.mark.symlog_twohot
 def test_symexp_matches_literal():
+    """symexp(y) = sign(y) (exp(|y|) - 1) matches the literal in float64; symexp(0) = 0."""
     ys = [0.0, 1e-7, -1e-7, 0.3, -0.3, 1.0, -1.0, 5.0, -5.0, 13.8, -13.8]
     got = symexp(torch.tensor(ys, dtype=torch.float64)).tolist()
     for y, x in zip(ys, got):
@@ -136,6 +139,7 @@ def test_symexp_matches_literal():
 
 @pytest.mark.symlog_twohot
 def test_symexp_inverts_symlog():
+    """symexp(symlog(x)) = x in float64 and float32, for x from 0 to +-1e6."""
     x = torch.tensor(SCALARS, dtype=torch.float64)
     torch.testing.assert_close(symexp(symlog(x)), x, rtol=1e-12, atol=1e-15)
     x32 = torch.tensor(SCALARS)
@@ -153,6 +157,8 @@ NONUNIFORM_BINS = [-3.0, -1.0, -0.5, 0.0, 0.1, 2.0, 10.0]
     (NONUNIFORM_BINS, [-3.0, -0.5, 0.1, 10.0, -2.0, -0.75, 0.05, 1.0, 9.99, 3.0, -100.0, 100.0]),
 ])
 def test_twohot_matches_literal(bins, xs):
+    """twohot(x, bins) [N, K] equals the literal weights (linear between the two neighbouring bins, one-hot at
+    or beyond the ends), on uniform and non-uniform bins, in float64 and float32."""
     got = twohot(torch.tensor(xs, dtype=torch.float64), torch.tensor(bins, dtype=torch.float64))
     assert got.shape == (len(xs), len(bins))
     for i, x in enumerate(xs):
@@ -169,6 +175,7 @@ def test_twohot_matches_literal(bins, xs):
 
 @pytest.mark.symlog_twohot
 def test_twohot_end_bins_are_one_hot():
+    """x at or beyond the first (last) bin puts all its weight on that bin: a one-hot row."""
     bins = torch.tensor(NONUNIFORM_BINS, dtype=torch.float64)
     got = twohot(torch.tensor([-1e9, bins[0].item(), bins[-1].item(), 1e9], dtype=torch.float64), bins)
     assert got[0].tolist() == got[1].tolist() == [1.0] + [0.0] * 6
@@ -177,6 +184,8 @@ def test_twohot_end_bins_are_one_hot():
 
 @pytest.mark.symlog_twohot
 def test_twohot_2d_shape_and_properties():
+    """twohot of x [3, 5] gives [3, 5, K] literal weights, nonnegative, at most two nonzero, summing to 1,
+    with mean x clipped to the bins; with the 255 head bins their mean is y."""
     bins_list = NONUNIFORM_BINS
     bins = torch.tensor(bins_list, dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
@@ -224,6 +233,8 @@ def kl_case(G=3, K=5, seed=0):
 @pytest.mark.kl_losses
 @pytest.mark.parametrize("free_nats", [1.0, 0.0, 0.5])
 def test_kl_losses_match_literal(free_nats):
+    """dyn and rep are scalars equal to the literal mean over (b, t) of max(free_nats, sum_g KL(q || p)), for
+    free_nats = 1, 0 and 0.5 (and in float32 with the default free_nats = 1)."""
     post, prior = kl_case()
     dyn, rep = kl_losses(post, prior, free_nats)
     assert dyn.dim() == 0 and rep.dim() == 0
@@ -238,6 +249,8 @@ def test_kl_losses_match_literal(free_nats):
 
 @pytest.mark.kl_losses
 def test_kl_free_bits_clip_per_step_after_summing_groups():
+    """Free bits clip each step's KL after summing its G groups: dyn differs from clipping each group's KL and
+    from clipping the batch mean."""
     post, prior = kl_case()
     kls = step_kls_literal(post.tolist(), prior.tolist())        # [B][T]
     flat = [kl for row in kls for kl in row]
@@ -268,6 +281,8 @@ def _grad(out, inp):
 
 @pytest.mark.kl_losses
 def test_kl_losses_gradients_go_where_eq8_says():
+    """Without the clip, dyn = KL(sg(q) || p) sends gradient to the prior only and rep = KL(q || sg(p)) to the
+    posterior only."""
     post, prior = kl_case()
     post = post.float().requires_grad_()
     prior = prior.float().requires_grad_()
@@ -282,6 +297,8 @@ def test_kl_losses_gradients_go_where_eq8_says():
 
 @pytest.mark.kl_losses
 def test_kl_steps_below_free_nats_get_no_gradient():
+    """Steps whose KL is below free_nats give dyn and rep no gradient, steps above do; with every step below,
+    both losses equal free_nats and train nothing."""
     post, prior = kl_case()
     kls = step_kls_literal(post.tolist(), prior.tolist())
     post = post.float().requires_grad_()
@@ -387,7 +404,7 @@ def test_unimix_floor_and_normalisation(unimix):
 # 6-7. RSSM: episode starts, shapes, GRU
 # =============================================================================================
 
-def mode_sample(self, logits, generator=None):
+def mode_sample(self, logits, generator=None, noise=None):
     """A deterministic stand-in for RSSM._sample: the mode, with the same straight-through gradient."""
     onehot = F.one_hot(logits.argmax(-1), self.classes).to(logits.dtype)
     probs = logits.exp()
@@ -403,6 +420,7 @@ def _observe_inputs(B=2, T=10, embed_dim=8, action_dim=2, seed=0):
     return embed, action, is_first
 
 
+@pytest.mark.rssm_step
 def test_is_first_mid_sequence_restarts_at_that_step():
     """t=5 is a fresh start for row 0: its deter, prior and posterior logits at t=5 do not depend on
     anything before t=5 (the previous action is zeroed), whatever was sampled before."""
@@ -421,7 +439,10 @@ def test_is_first_mid_sequence_restarts_at_that_step():
     assert (post["deter"][1, 5] - fresh_post["deter"][1, 0]).abs().max().item() > 1e-3
 
 
+@pytest.mark.rssm_step
 def test_is_first_mid_sequence_matches_fresh_sequence_with_deterministic_samples(monkeypatch):
+    """With mode samples, a row reset by is_first at t=5 has from t=5 on the posteriors and priors of a fresh
+    sequence started there; the row not reset keeps its history, and the steps before t=5 are unchanged."""
     monkeypatch.setattr(RSSM, "_sample", mode_sample)
     rssm = small_rssm().eval()
     embed, action, is_first = _observe_inputs()
@@ -441,6 +462,7 @@ def test_is_first_mid_sequence_matches_fresh_sequence_with_deterministic_samples
     torch.testing.assert_close(post["deter"][:, :5], plain_post["deter"][:, :5], atol=0, rtol=0)
 
 
+@pytest.mark.rssm_step
 def test_action_at_episode_start_is_ignored():
     """action[:, t] is a_{t-1}; where is_first[:, t] there is no previous action: it is zeroed."""
     rssm = small_rssm().eval()
@@ -464,7 +486,10 @@ def test_action_at_episode_start_is_ignored():
     assert (post["deter"][:, 1] - post3["deter"][:, 1]).abs().max().item() > 1e-4
 
 
+@pytest.mark.rssm_step
 def test_rssm_shapes():
+    """RSSM shapes: feat_dim = D + G K, one initial state (tanh(h0), one-hot z) for every row, [B, (T,) ...]
+    states from imagine_step and observe; the prior has no stoch and the same deter as the posterior."""
     D, G, K, A, E = 16, 3, 5, 2, 8
     rssm = small_rssm(G, K)
     assert rssm.feat_dim == D + G * K
@@ -487,6 +512,7 @@ def test_rssm_shapes():
     assert torch.equal(post["deter"], prior["deter"])
 
 
+@pytest.mark.rssm_step
 def test_observe_batched_prior_equals_the_prior_of_each_obs_step():
     # observe() computes p(z_t | h_t) for all steps after the loop; a step-by-step obs_step loop
     # under the same generator must give the same posteriors and priors
@@ -514,6 +540,71 @@ def test_layernorm_gru_shape_and_update_bias():
     for i in range(4):
         for j in range(10):
             assert math.isclose(out[i, j].item(), keep * h[i, j].item(), rel_tol=1e-5, abs_tol=1e-7)
+
+
+def unimix_logprobs_literal(raw, groups, classes, unimix):
+    """Raw network outputs (a list of G*K floats) -> [G][K] log-probabilities of softmax mixed with 1% uniform."""
+    out = []
+    for g in range(groups):
+        row = raw[g * classes:(g + 1) * classes]
+        p = [math.exp(v) for v in log_softmax_literal(row)]
+        out.append([math.log((1 - unimix) * pk + unimix / classes) for pk in p])
+    return out
+
+
+@pytest.mark.rssm_step
+def test_rssm_step_matches_the_networks_called_row_by_row():
+    """Eq. 7, one row at a time: h_t = GRU(img_in([z_{t-1}, a_{t-1}]), h_{t-1}); the prior's and the
+    posterior's log-probabilities are the unimix softmax of prior_net(h_t) and post_net([h_t, e_t]);
+    rows with is_first start from the initial state with a zero action."""
+    rssm = small_rssm(3, 5)
+    g = torch.Generator().manual_seed(0)
+    B = 4
+    state = rssm.imagine_step(rssm.initial(B), torch.rand(B, 2, generator=g) * 2 - 1, g)   # a non-initial state
+    action, embed = torch.rand(B, 2, generator=g) * 2 - 1, torch.randn(B, 8, generator=g)
+    is_first = torch.tensor([False, True, False, True])
+    with torch.no_grad():
+        img = rssm.imagine_step(state, action, torch.Generator().manual_seed(1))
+        post, prior = rssm.obs_step(state, action, embed, is_first, torch.Generator().manual_seed(1))
+        init = rssm.initial(1)
+        for b in range(B):
+            for out, fresh in ((img, False), (post, bool(is_first[b]))):
+                z = (init if fresh else state)["stoch"][0 if fresh else b].flatten()
+                h_prev = (init if fresh else state)["deter"][0 if fresh else b]
+                a = torch.zeros(2) if fresh else action[b]
+                x = rssm.img_in(torch.cat([z, a])[None])
+                h = rssm.core(x, h_prev[None])[0]
+                torch.testing.assert_close(out["deter"][b], h, rtol=1e-5, atol=1e-6)
+                raw = (rssm.post_net(torch.cat([h, embed[b]])[None]) if out is post else rssm.prior_net(h[None]))[0]
+                want = torch.tensor(unimix_logprobs_literal(raw.tolist(), 3, 5, rssm.unimix))
+                torch.testing.assert_close(out["logprobs"][b], want, rtol=1e-5, atol=1e-5)
+            want_prior = torch.tensor(unimix_logprobs_literal(rssm.prior_net(post["deter"][b][None])[0].tolist(),
+                                                              3, 5, rssm.unimix))
+            torch.testing.assert_close(prior["logprobs"][b], want_prior, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(prior["deter"], post["deter"])
+
+
+@pytest.mark.rssm_step
+def test_rssm_step_samples_each_latent_from_its_own_distribution():
+    """z_t is one-hot per group, drawn with the probabilities of its logprobs (prior and posterior
+    alike), and carries the straight-through gradient to the network that made the distribution."""
+    rssm = small_rssm(2, 4)
+    M = 6000
+    state = {k: v.expand(M, *v.shape[1:]) for k, v in rssm.initial(1).items()}
+    action = torch.full((M, 2), 0.3)
+    embed = torch.randn(1, 8, generator=torch.Generator().manual_seed(0)).expand(M, 8)
+    img = rssm.imagine_step(state, action, torch.Generator().manual_seed(1))
+    post, _ = rssm.obs_step(state, action, embed, torch.zeros(M, dtype=torch.bool), torch.Generator().manual_seed(2))
+    for out in (img, post):
+        z = out["stoch"].detach()
+        assert ((z.round() == 0) | (z.round() == 1)).all() and (z.round().sum(-1) == 1).all()
+        p = out["logprobs"][0].detach().exp()                               # [G, K], the same for every row
+        freq = z.round().mean(0)
+        se = (p * (1 - p) / M).sqrt()
+        assert ((freq - p).abs() < 5 * se + 1e-3).all(), (freq, p)
+    rssm.zero_grad()
+    (img["stoch"] * torch.arange(4.0)).sum().backward()
+    assert rssm.prior_net[-1].weight.grad.abs().sum() > 0                  # straight-through into p(z | h)
 
 
 # =============================================================================================
@@ -560,7 +651,10 @@ def test_twohot_head_loss_matches_literal():
 METRIC_KEYS = {"wm_loss", "wm_pred", "wm_dyn", "wm_rep", "wm_kl", "wm_recon", "wm_reward_nll", "wm_cont_nll"}
 
 
+@pytest.mark.world_model_loss
 def test_world_model_loss_structure_and_eq8_sum():
+    """WorldModel.loss = pred_scale L_pred + dyn_scale L_dyn + rep_scale L_rep with its metrics and shapes,
+    the encoder on symlog(obs), and each term (recon, reward, continue, free-bits KL) recomputed literally."""
     cfg = small_cfg(pred_scale=2.0, dyn_scale=0.3, rep_scale=0.7)  # unequal, so a mix-up shows
     torch.manual_seed(0)
     wm = WorldModel((5,), 2, cfg)
@@ -603,6 +697,13 @@ def test_world_model_loss_structure_and_eq8_sum():
     assert math.isclose(m["wm_recon"], recon / 18, rel_tol=1e-4)
     assert math.isclose(m["wm_reward_nll"], rew / 18, rel_tol=1e-4)
     assert math.isclose(m["wm_cont_nll"], con / 18, rel_tol=1e-4)
+    # dyn and rep: free-bits KL between the posterior the loss returned and the prior p(z_t | h_t) of its h_t
+    with torch.no_grad():
+        prior = wm.rssm._dist(wm.rssm.prior_net(post["deter"])).tolist()
+    kl = kl_loss_literal(post["logprobs"].tolist(), prior, cfg.free_nats)
+    assert math.isclose(m["wm_dyn"], kl, rel_tol=1e-4) and math.isclose(m["wm_rep"], kl, rel_tol=1e-4)
+    want = 2.0 * (recon + rew + con) / 18 + 0.3 * kl + 0.7 * kl
+    assert math.isclose(loss.item(), want, rel_tol=1e-4)
 
 
 def test_world_model_update_returns_detached_posterior_and_changes_params():
@@ -686,7 +787,10 @@ def test_world_model_learns_cartpole_from_random_episodes():
 # 11. Pixels
 # =============================================================================================
 
+@pytest.mark.world_model_loss
 def test_world_model_pixels_loss_and_gradients():
+    """On 64x64 uint8 pixels the loss is finite, encoder and decoder get finite nonzero gradients, and
+    wm_recon is the squared error against obs / 255, summed over pixels and averaged over (b, t)."""
     cfg = small_cfg(cnn_depth=8)
     torch.manual_seed(0)
     wm = WorldModel((3, 64, 64), 2, cfg)
@@ -739,6 +843,7 @@ def test_world_model_deterministic_under_seed():
     assert build_and_eval(5, 1)[0] != a[0]   # the build seed matters
 
 
+@pytest.mark.world_model_loss
 def test_two_updates_give_the_losses_of_commit_55544c0():
     """The speed work (priors batched after the filter loop, the GRU's W_h h split) changes no number:
     two seeded updates give the losses that commit 55544c0 gave (recorded there), to float tolerance."""
@@ -762,7 +867,10 @@ def test_two_updates_give_the_losses_of_commit_55544c0():
             assert m[k] == pytest.approx(v, rel=1e-5), k
 
 
+@pytest.mark.rssm_step
 def test_shared_noise_candidates_differ_only_through_their_actions():
+    """imagine_step with shared_noise: N_c candidates with identical actions draw identical z
+    (independent noise does not); a single candidate's z equals candidate 0's z under independent noise."""
     rssm = small_rssm(3, 5)
     state = rssm.initial(6)
     g = torch.Generator().manual_seed(0)
