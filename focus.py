@@ -122,10 +122,11 @@ def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_sc
     ret [H, N]       V^lambda_t (lambda_return), with its graph: the return is back-propagated
                      through the learned dynamics into the actions (and, through u, into pi_phi1)
     scale []         S = max(1, P95 - P5) of the returns (ReturnNorm.scale)
-    entropy [H, N]   H_t = H[pi_phi2(a | sg(s_t), sg(u_t))] (normal_entropy of the policy's std)
+    entropy [H, N]   H_t = H[pi_phi2(a | sg(s_t), sg(u_t))] (Focus.entropy)
     weight [H, N]    w_t = prod_{j<t} gamma c_j (imagination_weights), constants
     div, cst []      L_div (Eq. 3) and L_cst (Eq. 4) of the first imagined step
-    baseline [H, N]  b_t = v(s_t) with --actor_baseline; None means b_t = 0 (the default)
+    baseline [H, N]  b_t = v(s_t) with --actor_baseline, used as given (not detached here: the caller's
+                     v(s_t) keeps its graph); None means b_t = 0 (the default)
     -> a scalar.
 
     NOTE (not in the paper): the return is divided by S (DreamerV3's return normalisation), so that
@@ -288,8 +289,10 @@ class PreferencePolicy(nn.Module):
 
         feat [N, F] -> Prompt(u [N, D], u_units [N, U], probs [N, U]). With n, n prompts per state:
         [n, N, ...]; the n prompts share one distribution pi_phi1(s), so the network runs once on the N
-        states, not n times. With cfg.prompt == "gumbel_topk", u_units = gumbel_topk(logits, self.k)
-        (the Appendix C.7 ablation) instead of the Bernoullis.
+        states, not n times; logits and probs are expanded to [n, N, U] before sampling. With
+        cfg.prompt == "gumbel_topk", u_units = gumbel_topk(logits, self.k) (the Appendix C.7 ablation)
+        instead of the Bernoullis; probs stays sigmoid(logits) in both cases.
+        Use straight_through_bernoulli and gumbel_topk for the samples: the tests replace them.
         """
         # BEGIN ASSIGNMENT preference_policy
         logits = self.logits(feat)
@@ -399,11 +402,14 @@ class Focus(nn.Module):
             line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
                       divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
-        next states. With the preference policy off, N_c = 1 and u is None.
+        next states (imagine_step with shared_noise=cfg.shared_noise). Use the helpers named above
+        for the samples: the tests replace them with deterministic stand-ins. With the preference
+        policy off, N_c = 1 (the candidate axis is kept, of size 1) and u is None.
 
         Returns a dict: feat [H+1, N, F] (s_0 = the start states), value [H+1, N], reward / cont
         [H, N], u [H, N, D] (detached; None without prompts), div / cst [] (0 without prompts),
-        first (mean / std / u / u_units / probs of step 0, [N_c, N, ...]) and action_std [].
+        first (mean / std / u / u_units / probs of step 0, [N_c, N, ...]) and action_std [] (the
+        policy's std averaged over all steps, candidates, starts and dimensions; detached).
         """
         # BEGIN ASSIGNMENT imagine
         H, N_c = self.cfg.horizon, self.n_c
@@ -456,6 +462,24 @@ class Focus(nn.Module):
         # END ASSIGNMENT imagine
 
     # -- Algorithm 1, line 16: Eq. 5 ---------------------------------------------------------------
+    def entropy(self, traj):
+        """Eq. 5's H(a_t | s_t, sg(u_t)) at the imagined states: [H, N].
+
+            (mean, std) = pi_phi2(sg(s_t), sg(u_t)) for s_t = traj["feat"][:-1] [H, N, F], u_t = traj["u"] [H, N, D]
+            H_t = normal_entropy(std)
+
+        A second pass of the interaction policy with the chosen prompts detached (sg(u): the entropy
+        bonus trains pi_phi2, never pi_phi1), and u = None when the preference policy is off.
+
+        NOTE (not in the paper): the states are detached too (as DreamerV3 does), so the entropy bonus
+        shapes the policy at each state and does not push on earlier actions or prompts.
+        """
+        # BEGIN ASSIGNMENT actor_loss
+        u = None if traj["u"] is None else traj["u"].detach()                  # sg(u_t) [H, N, D]
+        _, std = self.policy(traj["feat"][:-1].detach(), u)                    # [H, N, D]
+        return normal_entropy(std)                                             # [H, N]
+        # END ASSIGNMENT actor_loss
+
     def update(self, wm, post, generator=None):
         """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...]."""
         cfg = self.cfg
@@ -473,15 +497,7 @@ class Focus(nn.Module):
         with frozen(wm, self.critic):   # world model and critic are not trained by the actor loss
             traj = self.imagine(wm, start, generator)
             ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)  # [H, N]
-            # entropy [H, N] = H(a_t | sg(s_t), sg(u_t)): a second pass of pi_phi2 at the imagined states
-            # feat[:-1] with the chosen prompts u detached (Eq. 5's sg(u)), then normal_entropy of its std.
-            # BEGIN ASSIGNMENT actor_loss
-            # NOTE (not in the paper): the states are detached too (as DreamerV3 does), so the entropy
-            # bonus shapes the policy at each state and does not push on earlier actions or prompts.
-            u = None if traj["u"] is None else traj["u"].detach()              # sg(u_t) [H, N, D]
-            _, std = self.policy(traj["feat"][:-1].detach(), u)                # [H, N, D]
-            entropy = normal_entropy(std)                                      # [H, N]
-            # END ASSIGNMENT actor_loss
+            entropy = self.entropy(traj)                                       # [H, N]
         weight = imagination_weights(traj["cont"], cfg.gamma)                  # [H, N]
         self.retnorm.update(ret)
         S = self.retnorm.scale()

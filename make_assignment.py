@@ -37,18 +37,20 @@ ROOT = os.path.dirname(os.path.abspath(__file__))
 BEGIN, END = "# BEGIN ASSIGNMENT", "# END ASSIGNMENT"
 
 # Where the paper (or DreamerV3) states each equation. It becomes the NotImplementedError message.
-POINTERS = {   # in the order of the paper: world model, policies, their losses, imagination, planning
+# The order is the order to do them in: the tests of each use only the code of those above it (and
+# the code that is never blanked), so a student who fills them in top to bottom is never blocked.
+POINTERS = {
     "symlog_twohot": "DreamerV3 symlog / two-hot, Appendix A",
     "rssm_step": "Eq. 7, Appendix A",
     "kl_losses": "Eq. 8, Appendix A",
     "world_model_loss": "Eq. 8, Appendix A",
-    "preference_policy": "Eq. 2, Section 3.2",
     "straight_through": "Eq. 2 and Section 3.3",
+    "preference_policy": "Eq. 2, Section 3.2",
     "normal_kl": "Eq. 3-4, Section 3.3",
     "diversity_loss": "Eq. 3, Section 3.3",
     "consistency_loss": "Eq. 4, Section 3.3",
-    "imagine": "Algorithm 1 lines 8-15, Section 3.3",
     "select_best": "Algorithm 1 line 14, Section 3.3",
+    "imagine": "Algorithm 1 lines 8-15, Section 3.3",
     "lambda_return": "Eq. 5, Section 3.3",
     "actor_loss": "Eq. 5, Section 3.3",
     "critic_loss": "Eq. 5, Section 3.3",
@@ -195,7 +197,8 @@ def handout(found, names, tests=None):
            "Each section is one assignment. In each function it names, replace the `raise NotImplementedError(...)`",
            "line between `# BEGIN ASSIGNMENT <name>` and `# END ASSIGNMENT <name>` with your code, and keep the",
            "markers. The docstring and the comments above the markers are the specification; read the paper",
-           "pointer first. `...` stands for code of the file that is not part of the assignment.", ""]
+           "pointer first. `...` stands for code of the file that is not part of the assignment.",
+           "The assignments are in the order to do them in: the tests of each use only code of the ones above it.", ""]
     for name in names:
         out += [f"## {name}", "", f"**In the paper:** {POINTERS[name]}.", "",
                 f"**Blanked:** {where(found, name)}.", ""]

@@ -292,7 +292,8 @@ class RSSM(nn.Module):
             h_t = self._deter_step(state, action)
             logprobs = self._dist(prior_net(h_t))              [..., G, K]   (p(z_t | h_t), unimix)
             z_t = self._sample(logprobs, generator, noise)     [..., G, K]   (noise: the first
-                  candidate's gumbel_noise(logprobs[0]) with shared_noise, else None)
+                  candidate's gumbel_noise(logprobs[0]) with shared_noise and a candidate axis,
+                  action.dim() > 2; else None: shared_noise means nothing for action [N, A])
         -> {"deter": h_t, "stoch": z_t, "logprobs": logprobs}
         """
         # BEGIN ASSIGNMENT rssm_step
@@ -377,7 +378,7 @@ class WorldModel(nn.Module):
         """Eq. 8 on a [B, T] batch -> (loss, posterior states [B, T, ...], metrics dict of floats).
 
             recon_t = sum_i (g(s_t)_i - symlog(x_t)_i)^2            state vectors (DreamerV3 symlog-MSE)
-                    = sum_pixels (g(s_t) - x_t / 255)^2             images (unit-variance Gaussian)
+                    = sum_{c,h,w} (g(s_t) - x_t / 255)^2            images (unit-variance Gaussian)
             rew_t   = -ln p(r_t | s_t)                              self.reward.loss (two-hot)
             con_t   = -ln p(c_t | s_t)                              Bernoulli with logit self.cont(s_t)
             pred    = mean_{b, t} (recon_t + rew_t + con_t)

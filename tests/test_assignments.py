@@ -1,13 +1,14 @@
 """Tests for the course kit, make_assignment.py.
 
 For every assignment: a student copy with it blanked must FAIL its own tests (`pytest -m NAME`, the
-command a student runs) with NotImplementedError, and the solution in this repository must PASS them.
-That is what makes an assignment gradable: its marked tests really reach the blanked code.
+command a student runs) with NotImplementedError, and once solved they must PASS, even while the
+assignments after it (in the order of POINTERS) are still blank. That is what makes an assignment
+gradable: its marked tests really reach the blanked code, and only the code above it.
 
 This file carries none of the assignment markers, on purpose: `pytest -m NAME` must never select it,
 or the pytest runs below would start themselves again. make_assignment.py does not copy it either.
-The subprocesses run only the marked tests (`-m`), stop at the first failure (`-x`) and keep quiet
-(`-q`), so that the whole file stays well under a minute on two cores.
+The subprocesses run only the marked tests (`-m`) and keep quiet (`-q`); the ladder below checks
+every assignment blank and solved with one pytest run per assignment, two at a time.
 """
 
 import ast
@@ -53,24 +54,68 @@ def all_blanked(tmp_path_factory):
 
 
 # ----------------------------------------------------------------------------------------------
-# The assignments are gradable: red when blanked, green when solved
+# The assignments are gradable: red when blanked, green when solved, in the order of POINTERS
 # ----------------------------------------------------------------------------------------------
 
-def test_solution_passes_every_assignment_check():
-    # all names in one run, to pay pytest's start-up (torch, dm_control imports) only once
-    code, text = pytest_marked(" or ".join(NAMES), ROOT)
-    assert code == 0, text   # 0: all selected tests passed (5 would mean none was selected)
-    assert " passed" in text, text
+def outcomes(junit_xml):
+    """{(test file, test name without parameters): [outcome, ...]} from a pytest --junitxml report;
+    an outcome is "passed", "skipped", or the failure / error message."""
+    import xml.etree.ElementTree as ET
+    out = {}
+    for case in ET.parse(junit_xml).iter("testcase"):
+        key = (case.get("classname").replace(".", "/") + ".py", case.get("name").split("[")[0])
+        bad = [c for c in case if c.tag in ("failure", "error")]
+        kind = (bad[0].get("message") or bad[0].tag) if bad else ("skipped" if case.find("skipped") is not None
+                                                                    else "passed")
+        out.setdefault(key, []).append(kind)
+    return out
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_blanked_assignment_fails_its_tests(name, tmp_path):
-    out = tmp_path / "copy"
-    report = make_copy([name], out)
-    assert f"cd {out} && python -m pytest -m {name}" in report   # the script says how to check
-    code, text = pytest_marked(name, out)
-    assert code == 1, text   # 1: tests ran and failed (not 5: no test selected, not 2-4: a crash)
-    assert f"NotImplementedError: {name}: see {POINTERS[name]} of the paper" in text, text
+@pytest.fixture(scope="module")
+def ladder(tmp_path_factory):
+    """The kit solved in order: rung k is a student copy with NAMES[k:] blanked (the last rung is this
+    repository, all solved). In rung k one pytest run selects the tests of NAMES[k - 1] (just solved:
+    they must pass) and of NAMES[k] (still blank: they must fail). Two runs at a time (two cores).
+    Returns {k: outcomes of rung k}."""
+    from concurrent.futures import ThreadPoolExecutor
+    root = tmp_path_factory.mktemp("ladder")
+
+    def rung(k):
+        where_ = ROOT if k == len(NAMES) else root / f"rung{k}"
+        if k < len(NAMES):
+            report = make_copy(NAMES[k:], where_)
+            assert f"cd {where_} && python -m pytest -m {NAMES[k]}" in report   # the script says how to check
+        expr = " or ".join(NAMES[max(k - 1, 0):k + 1])
+        xml = root / f"rung{k}.xml"
+        python(["-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", expr, f"--junitxml={xml}"], where_)
+        return outcomes(xml)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(enumerate(pool.map(rung, range(len(NAMES) + 1))))
+
+
+def checks_of(name):
+    """(test file, test name) of every test marked `name`."""
+    return [(rel, test) for rel, test, _ in marked_tests(ROOT)[name]]
+
+
+@pytest.mark.parametrize("k", range(len(NAMES)))
+def test_solved_in_order_each_assignment_passes_while_the_later_ones_are_blank(ladder, k):
+    # POINTERS is the order to do them in: with assignment k solved and every later one still blank,
+    # k's tests pass: they use only code of the assignments above it (and code that is never blanked)
+    results = ladder[k + 1]
+    for key in checks_of(NAMES[k]):
+        assert key in results and set(results[key]) <= {"passed", "skipped"}, (key, results.get(key))
+        assert "passed" in results[key], key
+
+
+@pytest.mark.parametrize("k", range(len(NAMES)))
+def test_blanked_assignment_fails_its_tests(ladder, k):
+    # every test of a blank assignment fails, and with the assignment's own NotImplementedError
+    name, results = NAMES[k], ladder[k]
+    message = f"NotImplementedError: {name}: see {POINTERS[name]} of the paper"
+    for key in checks_of(name):
+        assert key in results and "passed" not in results[key], (key, results.get(key))
+        assert any(message in m for m in results[key] if m != "skipped"), (key, results[key])
 
 
 def test_blanked_kit_fails_the_end_to_end_check(all_blanked):

@@ -223,7 +223,7 @@ def test_reset_continues_the_random_stream():
     first_a, second_a = a.reset(), a.reset()
     first_b, second_b = b.reset(), b.reset()
     assert not torch.equal(first_a, second_a)  # a new episode starts elsewhere...
-    assert torch.equal(second_a, second_b)  # ...reproducibly
+    assert torch.equal(first_a, first_b) and torch.equal(second_a, second_b)  # ...reproducibly
 
 
 def test_true_terminal_has_discount_zero(monkeypatch):

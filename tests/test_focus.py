@@ -306,7 +306,6 @@ def test_diversity_loss_second_kl_argument_carries_no_gradient():
 
 
 @pytest.mark.diversity_loss
-@pytest.mark.straight_through
 def test_diversity_loss_gradient_reaches_straight_through_u():
     """With u = straight_through_bernoulli(p), L_div back-propagates into p, and d L_div / d p equals the
     literal d L_div / d u at the sampled 0/1 u."""
@@ -393,7 +392,6 @@ def test_consistency_loss_gradients_match_literal(hard):
 
 
 @pytest.mark.consistency_loss
-@pytest.mark.straight_through
 def test_consistency_loss_gradient_reaches_straight_through_u():
     """With u = straight_through_bernoulli(p), L_cst back-propagates into p, and d L_cst / d p equals the
     literal d L_cst / d u at the sampled 0/1 u."""
@@ -647,7 +645,6 @@ def test_take_gathers_candidate_per_trajectory():
 
 
 @pytest.mark.imagine
-@pytest.mark.select_best
 def test_imagination_keeps_the_candidate_with_highest_value():
     """imagine evaluates the N_c candidates [N_c, N] once per step and keeps, as s_{t+1} and its value, the
     candidate with the highest v(s^n) (not always candidate 0)."""
@@ -712,7 +709,6 @@ def test_straight_through_bernoulli_generator_repeatable():
 
 
 @pytest.mark.preference_policy
-@pytest.mark.straight_through
 def test_preference_policy_sample_expands_units_to_action_dims():
     """PreferencePolicy.sample: probs = sigmoid(logits(s)) per unit, 0/1 u_units (both occur), each action dim
     of unit j equal to u_units[j], and a gradient from u into pi_phi1's network."""
@@ -926,11 +922,58 @@ def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
     assert traj["cst"].item() == pytest.approx(consistency_literal(*lists) / norm, rel=1e-4, abs=1e-6)
 
 
+@pytest.mark.imagine
+def test_imagine_without_prompts_and_under_a_generator():
+    """With the preference policy off, imagine keeps a candidate axis of 1: u is None, L_div = L_cst = 0,
+    the shapes are those of N_c = 4. The rollout depends on the generator only, not on the global RNG."""
+    cfg = small_cfg(preference="off")
+    wm, agent, post = make_models(cfg)
+    start = flat_start(post)
+    N, H = start["deter"].shape[0], cfg.horizon
+    runs = []
+    for scramble in (0, 999):
+        torch.manual_seed(scramble)
+        runs.append(agent.imagine(wm, start, torch.Generator().manual_seed(4)))
+    traj = runs[0]
+    assert traj["feat"].shape == (H + 1, N, wm.rssm.feat_dim) and traj["value"].shape == (H + 1, N)
+    assert traj["reward"].shape == traj["cont"].shape == (H, N)
+    assert traj["u"] is None and traj["div"].item() == 0.0 and traj["cst"].item() == 0.0
+    assert traj["first"]["mean"].shape == (1, N, ACTION_DIM)
+    for key in ("feat", "value", "reward", "cont"):
+        assert torch.equal(runs[0][key], runs[1][key]), key
+    other = agent.imagine(wm, start, torch.Generator().manual_seed(5))
+    assert not torch.equal(other["feat"], traj["feat"])
+
+
+@pytest.mark.actor_loss
+def test_entropy_is_the_policy_entropy_with_prompts_and_states_detached():
+    """Focus.entropy = normal_entropy of pi_phi2(sg(s_t), sg(u_t))'s std at the imagined states: it trains
+    pi_phi2 but sends no gradient to pi_phi1 (through u) nor back through the imagined states."""
+    cfg = small_cfg()
+    wm, agent, post = make_models(cfg)
+    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    u = traj["u"].clone().requires_grad_(True)                      # stands in for a prompt with a graph
+    ent = agent.entropy(dict(traj, u=u))
+    H, N = traj["reward"].shape
+    assert ent.shape == (H, N)
+    with torch.no_grad():
+        _, std = agent.policy(traj["feat"][:-1], traj["u"])
+    torch.testing.assert_close(ent, normal_entropy(std))
+    agent.zero_grad(set_to_none=True)
+    wm.zero_grad(set_to_none=True)
+    ent.sum().backward()
+    assert u.grad is None                                            # sg(u)
+    assert all(p.grad is None for p in agent.preference.parameters())
+    assert all(p.grad is None for p in wm.parameters())              # sg(s_t): nothing flows into the dynamics
+    assert sum(p.grad.abs().sum() for p in agent.actor.parameters() if p.grad is not None) > 0
+    flat = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, small_cfg(preference="off"))
+    assert flat.entropy(dict(traj, u=None)).shape == (H, N)          # no prompt: u is None
+
+
 # ==============================================================================================
 # The agent: preference off, imagination shapes, gradient flow, learning, determinism
 # ==============================================================================================
 
-@pytest.mark.imagine
 def test_preference_off_is_a_flat_actor():
     """With preference="off": N_c = 1, no prompts (u is None), L_div = L_cst = 0, the usual shapes and finite
     metrics without pref_freq; the update trains the actor and leaves the preference policy untouched."""
@@ -1061,7 +1104,6 @@ def test_return_alone_reaches_the_preference_policy():
     assert sum(g.abs().sum() for g in snap["pref"] if g is not None) > 1e-6
 
 
-@pytest.mark.actor_loss
 def test_entropy_term_does_not_reach_phi1_through_u():
     # H(a_t | s_t, sg(u_t)): with H = 1 the only state of the entropy term is the (detached) start
     # state, and with zero reward/critic output layers and no L_div / L_cst, phi1 can only get a
@@ -1119,7 +1161,6 @@ def test_learns_a_toy_latent_problem():
             assert (mean.mean(0) > 0.5).all(), mean.mean(0)
 
 
-@pytest.mark.imagine
 def test_update_is_deterministic_under_a_generator():
     """Three updates under the same generator seed give identical metrics and weights whatever the global RNG;
     another generator seed gives another update."""
@@ -1243,7 +1284,6 @@ def test_imagination_weights_are_the_discounted_survival_probabilities():
     assert not w.requires_grad                                            # constants in the losses
 
 
-@pytest.mark.actor_loss
 @pytest.mark.parametrize("baseline", [False, True])
 def test_actor_loss_with_and_without_the_critic_baseline(baseline):
     # with eta = 0 and no L_div / L_cst the actor loss is mean_t,n w_t * -(V^lambda_t - [v(s_t)]) / S:
@@ -1269,7 +1309,11 @@ def test_imagining_n_c_actions_from_one_shared_state_equals_repeating_the_state(
     # imagine_step(state [N], action [N_c, N]) broadcasts the shared state (W_h h computed once in the
     # GRU); it must give what the same step gives on the state repeated N_c times, sample for sample
     cfg = small_cfg()
-    wm, agent, post = make_models(cfg)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
+    with torch.no_grad():   # posterior states from the filter alone (no world-model loss needed)
+        post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
     state = flat_start(post)
     N, N_c = state["deter"].shape[0], 4
     action = torch.rand(N_c, N, ACTION_DIM, generator=torch.Generator().manual_seed(1)) * 2 - 1
