@@ -3,7 +3,7 @@
 How an instructor uses it:
 
     python make_assignment.py --list                                # the assignments, their paper pointers and tests
-    python make_assignment.py diversity_loss consistency_loss --out ../hw3
+    python make_assignment.py diversity_loss consistency_loss --out ../hw3   # the copy, with ../hw3/HANDOUT.md
     cd ../hw3 && python -m pytest -m diversity_loss                 # what a student runs: red until solved
 
 In the source, the body of each equation sits between two marker comments:
@@ -21,8 +21,13 @@ raises only when it is called: the copy still imports, and every test that does 
 function still passes. One name may mark several blocks (symlog_twohot: symlog, symexp, twohot).
 The tests of an assignment carry the pytest marker of the same name (registered in pytest.ini).
 
-Adding an assignment: put the markers around a body, add a line to POINTERS below, register the marker
-in pytest.ini, and mark the tests that check it. The script refuses to run while the markers and POINTERS
+HANDOUT.md (written into every copy) is generated from the source: per assignment, its paper pointer,
+the signature and docstring of each blanked function, the comments just above a block that sits inside
+a longer body, and the docstring (or opening comments) of every test that carries its marker.
+
+Adding an assignment: put the markers around a body, add a line to POINTERS below (at the place in the
+order where its tests need only the assignments above it), register the marker in pytest.ini, and mark
+the tests that check it, each with a docstring that says what it checks. The script refuses to run while the markers and POINTERS
 disagree. The copy gets every project file except this script, tests/test_assignments.py (both are for
 the instructor), and caches, virtual environments, runs/ and results/. Exit codes: 2 for a wrong command
 line, 1 for broken markers in the source.
@@ -155,7 +160,7 @@ def where(found, name):
 # ----------------------------------------------------------------------------------------------
 
 END_TO_END = ("python -m pytest -m end_to_end",                            # a small model, 400 frames
-              "python train.py --task cartpole_balance --config tiny --steps 3000")   # the real preset
+              "python train.py --task cartpole_balance --config tiny --steps 3000 --logdir runs/check")   # tiny preset
 
 
 def marked_tests(root=ROOT):
@@ -217,8 +222,9 @@ def handout(found, names, tests=None):
                 while lines[i].strip().startswith("#"):
                     context.insert(0, lines[i].rstrip("\n"))
                     i -= 1
-                if i + 1 > body.end_lineno:                            # code between docstring and block
-                    out.append(indent + "...")
+                before = lines[body.end_lineno:i + 1] if ast.get_docstring(node) else lines[node.body[0].lineno - 1:i + 1]
+                if any(l.strip() for l in before):   # code between the docstring and the block: the names it sets
+                    out += ([l.rstrip("\n") for l in before] if len(before) <= 15 else [indent + "..."])
                 out += context + [l.rstrip("\n") for l in blank(lines[b:e + 1], [(n, 0, e - b)], [n])]
                 if e + 1 < node.end_lineno:
                     out.append(indent + "...")
@@ -229,7 +235,8 @@ def handout(found, names, tests=None):
     out += ["## When every blank is filled", "",
             f"`{END_TO_END[0]}` trains the whole agent for 400 frames with a small model, then evaluates and",
             f"plots it. `{END_TO_END[1]}` is the real tiny preset on a short budget: it should",
-            "finish without an error and write its plots and checkpoint to `runs/` (the README says how long it takes).", ""]
+            "finish without an error and write its plots and checkpoint to `runs/check/` (the README says how long it",
+            "takes).", ""]
     return "\n".join(out)
 
 

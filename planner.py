@@ -58,7 +58,22 @@ class SMCPlanner:
 
     @torch.no_grad()
     def act(self, state, generator=None):
-        """Algorithm 1, lines 22-32."""
+        """Algorithm 1, lines 22-32: state (the posterior s_t, [1, ...]) -> (action [D], info).
+
+            line 22-24   N_p particles at s_t, each with its prompt u_n ~ pi_phi1(s_t) (fixed over the
+                         horizon) and log w_n = 0 (w_n = 1)
+            line 25-29   for h = 0 .. L-1:  a_n ~ pi_phi2(s_n, u_n) (sample_action),
+                         s_n' ~ p(s' | s_n, a_n) (imagine_step), log w_n += r^(s_n') + gamma v(s_n') - v(s_n)
+                         (smc_log_weights on that one step), then s_n <- s_n'
+            line 31-32   n ~ Categorical(logits = log w / temperature), the action = particle n's first action
+
+        The temperature is cfg.smc_temp, times the return scale S when cfg.smc_retnorm (both NOTEs).
+        Options: cfg.smc_loglik adds log pi_phi2(a | s, u) to log w each step; cfg.smc_resample
+        resamples the particles (with their prompts and first actions) after every step but the last
+        and resets log w. The solution defines `log_w` [N_p], `n` (the drawn particle), `root` [N_p]
+        (which particle's first action each one carries), `u_units` and `probs` (None without prompts):
+        the info below reads them. All randomness from `generator`.
+        """
         wm, agent, cfg = self.wm, self.agent, self.cfg
         N_p, L = cfg.n_p, cfg.plan_horizon
         # BEGIN ASSIGNMENT smc_planning
