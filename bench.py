@@ -275,6 +275,8 @@ SWEEP_SETS = {
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
     # FOCUS with the current defaults (actor 3e-4): independent vs shared latent noise of the N_c candidates
     "focus_shared_noise": ["--shared_noise", "true"],
+    # FOCUS: line 14 chooses the prompt, the trajectory continues with a fresh action of it (focus.Focus.imagine)
+    "focus_resample": ["--candidate_action", "resample"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],

@@ -399,6 +399,8 @@ class Focus(nn.Module):
             line 12   one next state per action      s^n ~ p(s' | s_t, a^n)          wm.rssm.imagine_step
             line 14   keep the best candidate        n* = argmax_n v(s^n)             self.value, select_best, take
                       s_{t+1} = s^{n*}; record v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}) and sg(u^{n*})
+                      (cfg.candidate_action == "resample", a NOTE below: s_{t+1} comes from a fresh
+                      action of pi_phi2(sg(s_t), u^{n*}) instead; the default "keep" is the above)
             line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
                       divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
@@ -437,9 +439,22 @@ class Focus(nn.Module):
             nxt = wm.rssm.imagine_step(state, action, generator, shared_noise=self.cfg.shared_noise)  # [N_c, N, ...]
             v_next = self.value(wm.rssm.feat(nxt))                      # [N_c, N]
             best = select_best(v_next)                                  # line 14: [N]
-            state = {k: take(v, best) for k, v in nxt.items()}          # [N, ...]
-            feats.append(wm.rssm.feat(state))
-            values.append(take(v_next, best))
+            if self.cfg.candidate_action == "resample" and N_c > 1:
+                # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the
+                # best next state, so the action noise eps of the kept path is the noise the selection
+                # favoured, and the reparameterised gradient d V / d std = (d V / d a) eps is biased
+                # upwards wherever V is still rising in a: the policy's std grows (measured: FOCUS's
+                # action std 0.4-1.0 at 40K frames where the flat actor's is 0.16-0.3). With
+                # --candidate_action resample, line 14 chooses the prompt, and the trajectory goes on
+                # with a fresh action of that prompt's policy and its own next state.
+                action = sample_action(take(mean, best), take(std, best), generator)    # [N, D]
+                state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
+                feats.append(wm.rssm.feat(state))
+                values.append(self.value(feats[-1]))
+            else:
+                state = {k: take(v, best) for k, v in nxt.items()}      # [N, ...]
+                feats.append(wm.rssm.feat(state))
+                values.append(take(v_next, best))
             # NOTE (not in the paper): reward and continue are predicted for the chosen candidate
             # only; the others' rewards are never used.
             rewards.append(wm.reward.mean(feats[-1]))

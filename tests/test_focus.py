@@ -945,6 +945,35 @@ def test_imagine_without_prompts_and_under_a_generator():
     assert not torch.equal(other["feat"], traj["feat"])
 
 
+def test_resampled_candidate_action_continues_from_a_fresh_action_of_the_chosen_prompt(monkeypatch):
+    """--candidate_action resample: line 14 still picks the candidate with the best next-state value, but
+    the trajectory goes on from imagine_step(s_t, a') with a' a new sample of pi_phi2(s_t, u_best)."""
+    monkeypatch.setattr(RSSM, "_sample", mode_sample)                     # deterministic next states
+    drawn = []
+    real_sample_action = focus.sample_action
+    monkeypatch.setattr(focus, "sample_action",
+                        lambda mean, std, generator=None: drawn.append(real_sample_action(mean, std, generator))
+                        or drawn[-1])
+    cfg = small_cfg(horizon=1, candidate_action="resample")
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    start = flat_start(post)
+    traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
+    candidates, fresh = drawn                                             # [N_c, N, D], then [N, D]
+    N = start["deter"].shape[0]
+    assert candidates.shape == (cfg.n_c, N, ACTION_DIM) and fresh.shape == (N, ACTION_DIM)
+    with torch.no_grad():
+        v_c = agent.value(wm.rssm.feat(wm.rssm.imagine_step(start, candidates.detach())))
+        best = v_c.argmax(0)
+        want = wm.rssm.feat(wm.rssm.imagine_step(start, fresh.detach()))
+        u_best = traj["first"]["u"][best, torch.arange(N)]
+    torch.testing.assert_close(traj["feat"][1], want)
+    torch.testing.assert_close(traj["value"][1], agent.value(want))
+    torch.testing.assert_close(traj["u"][0], u_best)
+    assert (fresh - candidates[best, torch.arange(N)]).abs().max() > 1e-3   # a new draw, not the candidate's
+    assert traj["feat"][1].requires_grad                                 # the return still reaches the actor
+
+
 @pytest.mark.actor_loss
 def test_entropy_is_the_policy_entropy_with_prompts_and_states_detached():
     """Focus.entropy = normal_entropy of pi_phi2(sg(s_t), sg(u_t))'s std at the imagined states: it trains

@@ -211,6 +211,7 @@ def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path, monkeypatch, c
     ["--planner", "cem"], ["--planner", "mppi"], ["--planner", "policy"], ["--preference", "off"],
     ["--div_scale", "0", "--cst_scale", "0"], ["--prompt", "gumbel_topk", "--topk_frac", "0.1"],
     ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--smc_resample", "true", "--smc_loglik", "true"],
+    ["--candidate_action", "resample", "--shared_noise", "true"],
 ], ids=lambda f: " ".join(f))
 def test_each_ablation_flag_runs(tmp_path, flags):
     d = run(tmp_path, "--steps", "200", "--prefill", "100", "--eval_every", "100000", *flags)
