@@ -22,15 +22,15 @@ function still passes. One name may mark several blocks (symlog_twohot: symlog, 
 The tests of an assignment carry the pytest marker of the same name (registered in pytest.ini).
 
 HANDOUT.md (written into every copy) is generated from the source: per assignment, its paper pointer,
-the signature and docstring of each blanked function, the comments just above a block that sits inside
-a longer body, and the docstring (or opening comments) of every test that carries its marker.
+the signature and docstring of each blanked function, the code and comments just above a block that
+sits inside a longer body, and the docstring (or opening comments) of every test that carries its marker.
 
 Adding an assignment: put the markers around a body, add a line to POINTERS below (at the place in the
 order where its tests need only the assignments above it), register the marker in pytest.ini, and mark
-the tests that check it, each with a docstring that says what it checks. The script refuses to run while the markers and POINTERS
-disagree. The copy gets every project file except this script, tests/test_assignments.py (both are for
-the instructor), and caches, virtual environments, runs/ and results/. Exit codes: 2 for a wrong command
-line, 1 for broken markers in the source.
+the tests that check it, each with a docstring that says what it checks. The script refuses to run
+while the markers and POINTERS disagree. The copy gets every project file except this script and
+tests/test_assignments.py (both are for the instructor), and leaves out caches, virtual environments,
+runs/, logs/ and results/. Exit codes: 2 for a wrong command line, 1 for broken markers in the source.
 """
 import argparse
 import ast
@@ -63,7 +63,7 @@ POINTERS = {
     "smc_planning": "Eq. 6 and Algorithm 1 lines 22-32, Section 3.4",
 }
 INSTRUCTOR_ONLY = {"make_assignment.py", "tests/test_assignments.py"}   # never copied, never scanned
-SKIP_DIRS = {"venv", "runs", "results", "__pycache__"}   # plus every hidden folder except .ci (CI script)
+SKIP_DIRS = {"venv", "runs", "results", "logs", "__pycache__"}   # plus every hidden folder except .ci (CI script)
 
 
 class MarkerError(Exception):
