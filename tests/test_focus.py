@@ -974,6 +974,42 @@ def test_resampled_candidate_action_continues_from_a_fresh_action_of_the_chosen_
     assert traj["feat"][1].requires_grad                                 # the return still reaches the actor
 
 
+@pytest.mark.parametrize("mode", ["keep", "resample"])
+def test_best_of_n_c_selection_biases_the_std_gradient_only_when_the_kept_action_is_kept(mode):
+    """Why --candidate_action exists. Toy dynamics s' = [a, 0...], reward = value = mean(a): line 14 keeps
+    the candidate with the largest mean(a) = the largest noise eps, so with "keep" the reparameterised
+    gradient of the return into the policy's std, mean(d r / d a * eps) = mean(eps_kept) / D, is clearly
+    positive, although the return's expectation does not depend on std. With "resample" it is ~0."""
+    D = ACTION_DIM
+    cfg = small_cfg(horizon=1, n_c=4, candidate_action=mode)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), D, cfg)
+    agent = Focus(wm.rssm.feat_dim, D, UNITS, cfg)
+
+    def imagine_step(state, action, generator=None, shared_noise=False):
+        lead = action.shape[:-1]
+        return {"deter": torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1),
+                "stoch": state["stoch"].expand(*lead, -1, -1), "logprobs": state["logprobs"].expand(*lead, -1, -1)}
+    wm.rssm.imagine_step = imagine_step
+    wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
+    agent.value = lambda feat: feat[..., :D].mean(-1)
+    with torch.no_grad():
+        agent.actor.net[-1].weight.zero_()                              # mean 0, std 0.9 sigmoid(2) + 0.1 everywhere
+        agent.actor.net[-1].bias.zero_()
+    N = 1000
+    stoch = torch.nn.functional.one_hot(torch.zeros(N, 4, dtype=torch.long), 4).float()
+    start = {"deter": torch.zeros(N, cfg.deter), "stoch": stoch, "logprobs": torch.log(0.97 * stoch + 0.01)}
+    traj = agent.imagine(wm, start, torch.Generator().manual_seed(1))
+    traj["reward"].mean().backward()
+    std_grad = agent.actor.net[-1].bias.grad[D:].mean().item()           # d return / d (std pre-activation)
+    dstd = 0.9 * math.exp(-2) / (1 + math.exp(-2)) ** 2                  # d std / d pre-activation at 0
+    eps_best = 1.0294                                                   # E[max of 4 standard normals]
+    if mode == "keep":   # d r / d std = mean_i(eps_i) / D over the kept candidate; its mean(eps) ~ eps_best / sqrt(D)
+        assert std_grad == pytest.approx(dstd * eps_best / math.sqrt(D) / D, rel=0.15)
+    else:
+        assert abs(std_grad) < 0.15 * dstd * eps_best / math.sqrt(D) / D
+
+
 @pytest.mark.actor_loss
 def test_entropy_is_the_policy_entropy_with_prompts_and_states_detached():
     """Focus.entropy = normal_entropy of pi_phi2(sg(s_t), sg(u_t))'s std at the imagined states: it trains
