@@ -733,9 +733,12 @@ def test_preference_policy_sample_expands_units_to_action_dims():
 
 
 @pytest.mark.preference_policy
-def test_gumbel_topk_selects_exactly_k_units():
+def test_gumbel_topk_selects_exactly_k_units(monkeypatch):
     """With prompt="gumbel_topk", every prompt selects exactly k = ceil(topk_frac * U) units, 0/1 in value
-    (up to rounding), for topk_frac = 0.25, 0.1 and 0.5."""
+    (up to rounding), for topk_frac = 0.25, 0.1 and 0.5, by Gumbel top-k over pi_phi1's logits."""
+    seen = []
+    real_topk = focus.gumbel_topk
+    monkeypatch.setattr(focus, "gumbel_topk", lambda logits, k, g=None: seen.append(logits) or real_topk(logits, k, g))
     U = 10
     units = [[i] for i in range(U)]
     for frac in (0.25, 0.1, 0.5):
@@ -749,6 +752,7 @@ def test_gumbel_topk_selects_exactly_k_units():
         assert torch.all(counts == k), (frac, counts.unique())
         assert torch.equal(u, u_units)                                 # one unit per dim here
         assert (u_units.detach() - u_units.detach().round()).abs().max() < 1e-6
+        torch.testing.assert_close(seen[-1], agent.preference.logits(feat))   # logits, not probabilities
 
 
 def test_gumbel_topk_with_k1_samples_the_softmax():
@@ -920,6 +924,20 @@ def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
     norm = cfg.n_c * cfg.n_c * ACTION_DIM
     assert traj["div"].item() == pytest.approx(diversity_literal(*lists) / norm, rel=1e-4, abs=1e-6)
     assert traj["cst"].item() == pytest.approx(consistency_literal(*lists) / norm, rel=1e-4, abs=1e-6)
+
+
+@pytest.mark.imagine
+@pytest.mark.parametrize("shared", [False, True])
+def test_imagine_passes_shared_noise_to_every_candidate_step(shared):
+    """Every imagination step asks the world model for its N_c next states with shared_noise = cfg.shared_noise."""
+    cfg = small_cfg(shared_noise=shared)
+    wm, agent, post = make_models(cfg)
+    flags = []
+    real_step = wm.rssm.imagine_step
+    wm.rssm.imagine_step = lambda state, action, generator=None, shared_noise=False: (
+        flags.append((action.shape[0], shared_noise)) or real_step(state, action, generator, shared_noise))
+    agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    assert flags == [(cfg.n_c, shared)] * cfg.horizon
 
 
 @pytest.mark.imagine

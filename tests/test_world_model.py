@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 import envs
+import world_model
 from config import Config
 from world_model import (RSSM, LayerNormGRU, TwoHotHead, WorldModel, kl_losses, symexp, symlog,
                          twohot)
@@ -652,7 +653,7 @@ METRIC_KEYS = {"wm_loss", "wm_pred", "wm_dyn", "wm_rep", "wm_kl", "wm_recon", "w
 
 
 @pytest.mark.world_model_loss
-def test_world_model_loss_structure_and_eq8_sum():
+def test_world_model_loss_structure_and_eq8_sum(monkeypatch):
     """WorldModel.loss = pred_scale L_pred + dyn_scale L_dyn + rep_scale L_rep with its metrics and shapes,
     the encoder on symlog(obs), and each term (recon, reward, continue, free-bits KL) recomputed literally."""
     cfg = small_cfg(pred_scale=2.0, dyn_scale=0.3, rep_scale=0.7)  # unequal, so a mix-up shows
@@ -699,11 +700,27 @@ def test_world_model_loss_structure_and_eq8_sum():
     assert math.isclose(m["wm_cont_nll"], con / 18, rel_tol=1e-4)
     # dyn and rep: free-bits KL between the posterior the loss returned and the prior p(z_t | h_t) of its h_t
     with torch.no_grad():
-        prior = wm.rssm._dist(wm.rssm.prior_net(post["deter"])).tolist()
-    kl = kl_loss_literal(post["logprobs"].tolist(), prior, cfg.free_nats)
+        prior = wm.rssm._dist(wm.rssm.prior_net(post["deter"]))
+    kl = kl_loss_literal(post["logprobs"].tolist(), prior.tolist(), cfg.free_nats)
     assert math.isclose(m["wm_dyn"], kl, rel_tol=1e-4) and math.isclose(m["wm_rep"], kl, rel_tol=1e-4)
     want = 2.0 * (recon + rew + con) / 18 + 0.3 * kl + 0.7 * kl
     assert math.isclose(loss.item(), want, rel_tol=1e-4)
+
+    # dyn and rep have the same value, so which is which shows only in what kl_losses is given and how
+    # its two results are weighted: a stand-in returns dyn = 1, rep = 10
+    seen = []
+
+    def spy(post_logits, prior_logits, free_nats=1.0):
+        seen.append((post_logits.detach(), prior_logits.detach(), free_nats))
+        return torch.tensor(1.0), torch.tensor(10.0)
+    monkeypatch.setattr(world_model, "kl_losses", spy)
+    torch.manual_seed(0)
+    loss2, post2, m2 = wm.loss(batch)
+    (q, p, free), = seen
+    torch.testing.assert_close(q, post2["logprobs"])                        # posterior first,
+    torch.testing.assert_close(p, wm.rssm._dist(wm.rssm.prior_net(post2["deter"])).detach())   # prior second
+    assert free == cfg.free_nats
+    assert math.isclose(loss2.item(), 2.0 * m2["wm_pred"] + 0.3 * 1.0 + 0.7 * 10.0, rel_tol=1e-5)
 
 
 def test_world_model_update_returns_detached_posterior_and_changes_params():
