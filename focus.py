@@ -443,8 +443,9 @@ class Focus(nn.Module):
                 # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the
                 # best next state, so the action noise eps of the kept path is the noise the selection
                 # favoured, and the reparameterised gradient d V / d std = (d V / d a) eps is biased
-                # upwards wherever V is still rising in a: the policy's std grows (measured: FOCUS's
-                # action std 0.4-1.0 at 40K frames where the flat actor's is 0.16-0.3). With
+                # upwards wherever V is still rising in a: the policy's std grows (measured, 40-50K
+                # frames: FOCUS 0.23-0.57 on walker_stand and 0.97 on reacher_easy, the flat actor
+                # 0.15-0.36 and 0.31; results/sweep.md). With
                 # --candidate_action resample, line 14 chooses the prompt, and the trajectory goes on
                 # with a fresh action of that prompt's policy and its own next state.
                 action = sample_action(take(mean, best), take(std, best), generator)    # [N, D]

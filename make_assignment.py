@@ -213,16 +213,18 @@ def handout(found, names, tests=None):
                     continue
                 qual, node = node_at(tree, b + 1)
                 body = node.body[0]                                   # the docstring, if there is one
-                indent = lines[body.lineno - 1][:len(lines[body.lineno - 1]) - len(lines[body.lineno - 1].lstrip())]
+                has_doc = ast.get_docstring(node) is not None
+                first = lines[body.lineno - 1]
+                indent = first[:len(first) - len(first.lstrip())]
                 out += [f"### `{rel}`: `{qual}`", "", "```python"]
                 out += [l.rstrip("\n") for l in lines[node.lineno - 1:body.lineno - 1]]      # the def line(s)
-                if ast.get_docstring(node):
+                if has_doc:
                     out += [l.rstrip("\n") for l in lines[body.lineno - 1:body.end_lineno]]  # the specification
                 context, i = [], b - 1   # comment lines right above BEGIN: what a block inside a body must set
                 while lines[i].strip().startswith("#"):
                     context.insert(0, lines[i].rstrip("\n"))
                     i -= 1
-                before = lines[body.end_lineno:i + 1] if ast.get_docstring(node) else lines[node.body[0].lineno - 1:i + 1]
+                before = lines[body.end_lineno if has_doc else body.lineno - 1:i + 1]
                 if any(l.strip() for l in before):   # code between the docstring and the block: the names it sets
                     out += ([l.rstrip("\n") for l in before] if len(before) <= 15 else [indent + "..."])
                 out += context + [l.rstrip("\n") for l in blank(lines[b:e + 1], [(n, 0, e - b)], [n])]

@@ -141,7 +141,7 @@ def test_copy_has_a_handout_of_the_chosen_assignments_only(tmp_path):
     make_copy(["imagine", "normal_kl"], out)
     text = (out / "HANDOUT.md").read_text(encoding="utf-8")
     assert "## imagine" in text and "## normal_kl" in text and "## diversity_loss" not in text
-    assert text.index("## normal_kl") < text.index("## imagine")          # in the paper's order
+    assert text.index("## normal_kl") < text.index("## imagine")          # in the order of POINTERS
     for name in ("imagine", "normal_kl"):
         assert f"**In the paper:** {POINTERS[name]}." in text
         assert f"**Check your work:** `python -m pytest -m {name}`" in text

@@ -184,6 +184,26 @@ def make_models(cfg, seed=0, units=UNITS, prior_logits=None):
     return wm, agent, post
 
 
+def record_imagination(agent):
+    """Wrap agent.imagine so that the first trajectory it returns is kept: -> a dict, "traj" once it ran."""
+    seen = {}
+    real_imagine = agent.imagine
+    agent.imagine = lambda wm_, start, gen=None: seen.setdefault("traj", real_imagine(wm_, start, gen))
+    return seen
+
+
+def toy_action_dynamics(wm, cfg, D):
+    """A world model whose next deterministic state is the action itself, h' = [a, 0...] (the latents
+    stay as they are), and whose reward is the mean of that action."""
+    def imagine_step(state, action, generator=None, shared_noise=False):   # action [N_c, N, D], state [N, ...]
+        lead = action.shape[:-1]
+        deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)
+        return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
+                "logprobs": state["logprobs"].expand(*lead, -1, -1)}
+    wm.rssm.imagine_step = imagine_step
+    wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
+
+
 def flat_start(post):
     return {k: v.detach().flatten(0, 1) for k, v in post.items()}   # [B*T, ...]
 
@@ -592,9 +612,7 @@ def test_update_trains_the_critic_on_what_it_imagined():
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
     critic_before, slow_before = copy.deepcopy(agent.critic), copy.deepcopy(agent.slow_critic)
-    seen = {}
-    real_imagine = agent.imagine
-    agent.imagine = lambda wm_, start, gen=None: seen.setdefault("traj", real_imagine(wm_, start, gen))
+    seen = record_imagination(agent)
     metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
     traj = seen["traj"]
     with torch.no_grad():
@@ -1003,13 +1021,7 @@ def test_best_of_n_c_selection_biases_the_std_gradient_only_when_the_kept_action
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), D, cfg)
     agent = Focus(wm.rssm.feat_dim, D, UNITS, cfg)
-
-    def imagine_step(state, action, generator=None, shared_noise=False):
-        lead = action.shape[:-1]
-        return {"deter": torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1),
-                "stoch": state["stoch"].expand(*lead, -1, -1), "logprobs": state["logprobs"].expand(*lead, -1, -1)}
-    wm.rssm.imagine_step = imagine_step
-    wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
+    toy_action_dynamics(wm, cfg, D)
     agent.value = lambda feat: feat[..., :D].mean(-1)
     with torch.no_grad():
         agent.actor.net[-1].weight.zero_()                              # mean 0, std 0.9 sigmoid(2) + 0.1 everywhere
@@ -1215,14 +1227,7 @@ def test_learns_a_toy_latent_problem():
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), D, cfg)
     agent = Focus(wm.rssm.feat_dim, D, UNITS, cfg)
-
-    def imagine_step(state, action, generator=None, shared_noise=False):   # action [N_c, N, D], state [N, ...]
-        lead = action.shape[:-1]
-        deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)             # h' = [a, 0...]
-        return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
-                "logprobs": state["logprobs"].expand(*lead, -1, -1)}
-    wm.rssm.imagine_step = imagine_step
-    wm.reward.mean = lambda feat: feat[..., :D].mean(-1)
+    toy_action_dynamics(wm, cfg, D)
     wm.cont_prob = lambda feat: torch.ones(feat.shape[:-1])
 
     g = torch.Generator().manual_seed(1)
@@ -1374,9 +1379,7 @@ def test_actor_loss_with_and_without_the_critic_baseline(baseline):
     cfg = small_cfg(actor_baseline=baseline, eta=0.0, div_scale=0.0, cst_scale=0.0)
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
-    seen = {}
-    real_imagine = agent.imagine
-    agent.imagine = lambda wm_, start, gen=None: seen.setdefault("traj", real_imagine(wm_, start, gen))
+    seen = record_imagination(agent)
     metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
     traj = seen["traj"]
     ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam).detach()

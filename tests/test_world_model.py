@@ -80,6 +80,16 @@ def log_softmax_literal(row):
     return [v - lse for v in row]
 
 
+def unimix_probs_literal(raw, groups, classes, unimix):
+    """Raw network outputs (a list of G*K floats) -> [G][K] probabilities: the softmax of each group
+    mixed with 1% (unimix) uniform, (1 - unimix) * softmax + unimix / K."""
+    out = []
+    for g in range(groups):
+        soft = [math.exp(v) for v in log_softmax_literal(raw[g * classes:(g + 1) * classes])]
+        out.append([(1 - unimix) * p + unimix / classes for p in soft])
+    return out
+
+
 def step_kls_literal(post, prior):
     """post, prior: nested lists [B][T][G][K] of logits -> [B][T] of KL(post || prior) summed over G."""
     out = []
@@ -393,12 +403,10 @@ def test_unimix_floor_and_normalisation(unimix):
     torch.testing.assert_close(p.sum(-1), torch.ones(64, G), atol=1e-5, rtol=0)
     # literal: (1 - unimix) * softmax(raw_g) + unimix / K, on a few rows
     for n in range(4):
+        ref = unimix_probs_literal(raw[n].tolist(), G, K, unimix)
         for gi in range(G):
-            row = raw[n, gi * K:(gi + 1) * K].tolist()
-            soft = [math.exp(v) for v in log_softmax_literal(row)]
             for k in range(K):
-                ref = (1 - unimix) * soft[k] + unimix / K
-                assert math.isclose(p[n, gi, k].item(), ref, rel_tol=1e-4, abs_tol=1e-7)
+                assert math.isclose(p[n, gi, k].item(), ref[gi][k], rel_tol=1e-4, abs_tol=1e-7)
 
 
 # =============================================================================================
@@ -543,16 +551,6 @@ def test_layernorm_gru_shape_and_update_bias():
             assert math.isclose(out[i, j].item(), keep * h[i, j].item(), rel_tol=1e-5, abs_tol=1e-7)
 
 
-def unimix_logprobs_literal(raw, groups, classes, unimix):
-    """Raw network outputs (a list of G*K floats) -> [G][K] log-probabilities of softmax mixed with 1% uniform."""
-    out = []
-    for g in range(groups):
-        row = raw[g * classes:(g + 1) * classes]
-        p = [math.exp(v) for v in log_softmax_literal(row)]
-        out.append([math.log((1 - unimix) * pk + unimix / classes) for pk in p])
-    return out
-
-
 @pytest.mark.rssm_step
 def test_rssm_step_matches_the_networks_called_row_by_row():
     """Eq. 7, one row at a time: h_t = GRU(img_in([z_{t-1}, a_{t-1}]), h_{t-1}); the prior's and the
@@ -577,10 +575,10 @@ def test_rssm_step_matches_the_networks_called_row_by_row():
                 h = rssm.core(x, h_prev[None])[0]
                 torch.testing.assert_close(out["deter"][b], h, rtol=1e-5, atol=1e-6)
                 raw = (rssm.post_net(torch.cat([h, embed[b]])[None]) if out is post else rssm.prior_net(h[None]))[0]
-                want = torch.tensor(unimix_logprobs_literal(raw.tolist(), 3, 5, rssm.unimix))
+                want = torch.tensor(unimix_probs_literal(raw.tolist(), 3, 5, rssm.unimix)).log()
                 torch.testing.assert_close(out["logprobs"][b], want, rtol=1e-5, atol=1e-5)
-            want_prior = torch.tensor(unimix_logprobs_literal(rssm.prior_net(post["deter"][b][None])[0].tolist(),
-                                                              3, 5, rssm.unimix))
+            want_prior = torch.tensor(unimix_probs_literal(rssm.prior_net(post["deter"][b][None])[0].tolist(),
+                                                           3, 5, rssm.unimix)).log()
             torch.testing.assert_close(prior["logprobs"][b], want_prior, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(prior["deter"], post["deter"])
 
