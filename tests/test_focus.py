@@ -1430,3 +1430,90 @@ def test_first_update_imagines_what_commit_55544c0_imagined():
                     L_cst=0.06421881169080734, policy_entropy=3.9924533367156982, value_error=0.23647823929786682)
     for k, v in recorded.items():
         assert m[k] == pytest.approx(v, rel=1e-5), k
+
+
+# Two seeded world-model + actor-critic updates per configuration, recorded at commit 580524c (before the
+# speed work of the throughput issue): every optimisation since must give these numbers to float tolerance.
+RECORDED_AT_580524C = {
+    "focus": [
+        dict(actor_loss=-0.12151127308607101, critic_loss=4.25573205947876, actor_grad_norm=0.1043630838394165,
+                     critic_grad_norm=1.6234530210494995, imag_return=0.33001402020454407,
+                     L_div=-0.0033824669662863016, L_cst=0.0013378920266404748, action_std=0.9159809350967407,
+                     return_scale=1.0, value_error=0.23554006218910217, policy_entropy=3.992668867111206,
+                     wm_loss=9.538331031799316, wm_grad_norm=6.524103164672852),
+        dict(actor_loss=-0.1519150584936142, critic_loss=4.387712001800537, actor_grad_norm=0.10656704753637314,
+                     critic_grad_norm=1.6374847888946533, imag_return=0.38221392035484314,
+                     L_div=-0.002425179583951831, L_cst=0.0009869333589449525, action_std=0.9168318510055542,
+                     return_scale=1.0, value_error=0.2261473834514618, policy_entropy=3.9964988231658936,
+                     wm_loss=9.909122467041016, wm_grad_norm=6.516278266906738),
+    ],
+    "flat": [
+        dict(actor_loss=-0.11327794939279556, critic_loss=4.474365711212158, actor_grad_norm=0.07047387212514877,
+                     critic_grad_norm=1.5565968751907349, imag_return=0.3008170425891876, L_div=0.0, L_cst=0.0,
+                     action_std=0.8750622868537903, return_scale=1.0, value_error=0.3299793004989624,
+                     policy_entropy=3.8537967205047607, wm_loss=9.321267127990723, wm_grad_norm=6.5507121086120605),
+        dict(actor_loss=-0.138864666223526, critic_loss=4.404282569885254, actor_grad_norm=0.05014050006866455,
+                     critic_grad_norm=1.4255424737930298, imag_return=0.3402751088142395, L_div=0.0, L_cst=0.0,
+                     action_std=0.8788694143295288, return_scale=1.0, value_error=0.2970349192619324,
+                     policy_entropy=3.8671398162841797, wm_loss=9.396827697753906, wm_grad_norm=6.339858055114746),
+    ],
+    "resample": [
+        dict(actor_loss=-0.10233816504478455, critic_loss=4.157750606536865, actor_grad_norm=0.09181337803602219,
+                     critic_grad_norm=1.5045822858810425, imag_return=0.20600152015686035,
+                     L_div=-0.0033824669662863016, L_cst=0.0013378920266404748, action_std=0.9180633425712585,
+                     return_scale=1.0, value_error=0.32662245631217957, policy_entropy=4.000302791595459,
+                     wm_loss=9.538331031799316, wm_grad_norm=6.524103164672852),
+        dict(actor_loss=-0.11565463244915009, critic_loss=4.251152992248535, actor_grad_norm=0.08622298389673233,
+                     critic_grad_norm=1.4792747497558594, imag_return=0.2495156228542328,
+                     L_div=-0.0035067901480942965, L_cst=0.0016340073198080063, action_std=0.9185398817062378,
+                     return_scale=1.0, value_error=0.3558475971221924, policy_entropy=4.002386569976807,
+                     wm_loss=9.909122467041016, wm_grad_norm=6.516278266906738),
+    ],
+    "shared_noise": [
+        dict(actor_loss=-0.12858174741268158, critic_loss=4.248215198516846, actor_grad_norm=0.1063021868467331,
+                     critic_grad_norm=1.553999900817871, imag_return=0.2881086468696594,
+                     L_div=-0.0033824669662863016, L_cst=0.0013378920266404748, action_std=0.916021466255188,
+                     return_scale=1.0, value_error=0.31605178117752075, policy_entropy=3.992839813232422,
+                     wm_loss=9.538331031799316, wm_grad_norm=6.524103164672852),
+        dict(actor_loss=-0.11133898794651031, critic_loss=4.275731086730957, actor_grad_norm=0.09847048670053482,
+                     critic_grad_norm=1.52816903591156, imag_return=0.26266324520111084,
+                     L_div=-0.0026920337695628405, L_cst=0.001519670826382935, action_std=0.9179273843765259,
+                     return_scale=1.0, value_error=0.26503533124923706, policy_entropy=4.000369071960449,
+                     wm_loss=9.909122467041016, wm_grad_norm=6.516278266906738),
+    ],
+    "gumbel_topk": [
+        dict(actor_loss=-0.12297240644693375, critic_loss=4.270921230316162, actor_grad_norm=0.1157633364200592,
+                     critic_grad_norm=1.596230149269104, imag_return=0.3401198089122772,
+                     L_div=-0.003360192524269223, L_cst=0.005057892762124538, action_std=0.9157611727714539,
+                     return_scale=1.0, value_error=0.23989352583885193, policy_entropy=3.991682529449463,
+                     wm_loss=9.538331031799316, wm_grad_norm=6.524103164672852),
+        dict(actor_loss=-0.1584388166666031, critic_loss=4.387702941894531, actor_grad_norm=0.0977771207690239,
+                     critic_grad_norm=1.6335320472717285, imag_return=0.40076667070388794,
+                     L_div=-0.002401941455900669, L_cst=0.0030478218104690313, action_std=0.9164636731147766,
+                     return_scale=1.0, value_error=0.23636174201965332, policy_entropy=3.993708848953247,
+                     wm_loss=9.909122467041016, wm_grad_norm=6.516278266906738),
+    ],
+}
+
+
+@pytest.mark.parametrize("case", sorted(RECORDED_AT_580524C))
+def test_two_updates_give_the_numbers_of_commit_580524c(case):
+    """The speed work on the actor-critic update (no-grad candidate selection, fast small softmax, the
+    shared state's half of the first layers computed once) changes no number: two seeded updates of the
+    world model and the agent give the losses and gradient norms that commit 580524c gave, for FOCUS, the
+    flat variant, and the resample, shared-noise and Gumbel top-k paths."""
+    changes = {"focus": {}, "flat": {"preference": "off"}, "resample": {"candidate_action": "resample"},
+               "shared_noise": {"shared_noise": True}, "gumbel_topk": {"prompt": "gumbel_topk"}}[case]
+    cfg = small_cfg(**changes)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
+    with torch.no_grad():   # non-zero reward and value heads, so that every path carries numbers
+        wm.reward.net[-1].weight.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(3))
+        agent.critic.net[-1].weight.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(4))
+    g = torch.Generator().manual_seed(5)
+    for i, want in enumerate(RECORDED_AT_580524C[case]):
+        post, m = wm.update(random_batch(4, 8, torch.Generator().manual_seed(i)))
+        m.update(agent.update(wm, post, g))
+        for k, v in want.items():
+            assert m[k] == pytest.approx(v, rel=1e-4, abs=1e-7), (i, k)
