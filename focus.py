@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from world_model import TwoHotHead, gumbel_noise, mlp, symlog, twohot
 
@@ -322,14 +323,23 @@ class InteractionPolicy(nn.Module):
             m, r = split(self.net(x))                       [..., D] each
             mean = tanh(m),   std = 0.9 * sigmoid(r + 2) + 0.1
 
-        feat [..., F], u [..., D] -> (mean [..., D], std [..., D]).
+        feat [..., F], u [..., D] -> (mean [..., D], std [..., D]); the leading dims of feat and u broadcast
+        (feat [N, F] with u [N_c, N, D] gives [N_c, N, D]).
 
         NOTE (not in the paper): the paper does not give the Normal's parameterisation; we use
         DreamerV3's: mean = tanh(.), std = 0.9 * sigmoid(. + 2) + 0.1 (in [0.1, 1], ~0.9 at start).
         """
         # BEGIN ASSIGNMENT preference_policy
-        x = torch.cat([feat, u], -1) if self.use_prompt else feat
-        mean, std = self.net(x).chunk(2, -1)
+        if self.use_prompt:
+            # The first layer's W concat(s, u), computed as W_s s + W_u u: the same numbers, but when the
+            # N_c prompts of a step share one state (feat [N, F], u [N_c, N, D]), W_s s is computed once
+            # for the N states and broadcast, not N_c times (Focus.imagine).
+            first = self.net[0]
+            w_s, w_u = first.weight.split([feat.shape[-1], u.shape[-1]], -1)
+            x = self.net[1:](F.linear(feat, w_s) + F.linear(u, w_u, first.bias))
+        else:
+            x = self.net(feat)
+        mean, std = x.chunk(2, -1)
         return torch.tanh(mean), (1.0 - 0.1) * torch.sigmoid(std + 2.0) + 0.1
         # END ASSIGNMENT preference_policy
 
@@ -372,8 +382,9 @@ class Focus(nn.Module):
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.retnorm = ReturnNorm(cfg.retnorm_decay)
         actor_params = list(self.actor.parameters()) + (list(self.preference.parameters()) if self.use_prompt else [])
-        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, eps=cfg.ac_eps)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
+        # fused=True: one kernel for all parameters instead of a few per tensor (the same Adam)
+        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, eps=cfg.ac_eps, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps, fused=True)
 
     # -- the pieces the planner uses too ---------------------------------------------------------
     def prompt(self, feat, generator=None, n=None):
@@ -404,7 +415,10 @@ class Focus(nn.Module):
             line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
                       divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
-        next states (imagine_step with shared_noise=cfg.shared_noise). Use the helpers named above
+        next states (imagine_step with shared_noise=cfg.shared_noise). Line 14's choice passes no
+        gradient, so the N_c next states may be drawn under torch.no_grad and the kept candidate's step
+        taken again with gradient on its drawn z (imagine_step(.., sample=z)): the same numbers as taking
+        it from the N_c with gradient, at a quarter of the backward work. Either form is correct. Use the helpers named above
         for the samples: the tests replace them with deterministic stand-ins. With the preference
         policy off, N_c = 1 (the candidate axis is kept, of size 1) and u is None.
 
@@ -426,8 +440,8 @@ class Focus(nn.Module):
             # actions just to put the policy's *input* somewhere more convenient.
             s_t = feats[-1].detach()                                    # sg(s_t) [N, F]
             u, u_units, probs = self.prompt(s_t, generator, n=N_c)      # line 10: u [N_c, N, D]
-            feat = s_t.expand(N_c, *s_t.shape)                          # [N_c, N, F]
-            mean, std = self.policy(feat, u)                            # line 11: [N_c, N, D]
+            # line 11: [N_c, N, D]; s_t [N, F] is shared by the N_c prompts (broadcast inside the policy)
+            mean, std = (x.expand(N_c, *x.shape[-2:]) for x in self.policy(s_t, u))
             action = sample_action(mean, std, generator)                # [N_c, N, D]
             if t == 0:                                                  # line 13: first step only
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
@@ -436,26 +450,33 @@ class Focus(nn.Module):
             # NOTE (not in the paper): with --shared_noise the N_c candidates share the latent's sampling
             # noise, so that line 14 picks the best action rather than the luckiest draw of the dynamics
             # (independent draws make the chosen path optimistic: results/README.md, value calibration).
-            nxt = wm.rssm.imagine_step(state, action, generator, shared_noise=self.cfg.shared_noise)  # [N_c, N, ...]
-            v_next = self.value(wm.rssm.feat(nxt))                      # [N_c, N]
-            best = select_best(v_next)                                  # line 14: [N]
-            if self.cfg.candidate_action == "resample" and N_c > 1:
-                # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the
-                # best next state, so the action noise eps of the kept path is the noise the selection
-                # favoured, and the reparameterised gradient d V / d std = (d V / d a) eps is biased
-                # upwards wherever V is still rising in a: the policy's std grows (measured, 40-50K
-                # frames: FOCUS 0.23-0.57 on walker_stand and 0.97 on reacher_easy, the flat actor
-                # 0.15-0.36 and 0.31; results/sweep.md). With
-                # --candidate_action resample, line 14 chooses the prompt, and the trajectory goes on
-                # with a fresh action of that prompt's policy and its own next state.
-                action = sample_action(take(mean, best), take(std, best), generator)    # [N, D]
-                state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
-                feats.append(wm.rssm.feat(state))
-                values.append(self.value(feats[-1]))
+            if N_c == 1:   # one candidate (the flat variant): nothing to choose
+                best = torch.zeros(s_t.shape[0], dtype=torch.long, device=s_t.device)
+                state = wm.rssm.imagine_step(state, action[0], generator)                   # [N, ...]
             else:
-                state = {k: take(v, best) for k, v in nxt.items()}      # [N, ...]
-                feats.append(wm.rssm.feat(state))
-                values.append(take(v_next, best))
+                # Which candidate to keep is decided without gradient (argmax passes none anyway) ...
+                with torch.no_grad():
+                    nxt = wm.rssm.imagine_step(state, action, generator, shared_noise=self.cfg.shared_noise)  # [N_c, N, ...]
+                    best = select_best(self.value(wm.rssm.feat(nxt)))                       # line 14: [N]
+                if self.cfg.candidate_action == "resample":
+                    # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the
+                    # best next state, so the action noise eps of the kept path is the noise the selection
+                    # favoured, and the reparameterised gradient d V / d std = (d V / d a) eps is biased
+                    # upwards wherever V is still rising in a: the policy's std grows (measured, 40-50K
+                    # frames: FOCUS 0.23-0.57 on walker_stand and 0.97 on reacher_easy, the flat actor
+                    # 0.15-0.36 and 0.31; results/sweep.md). With
+                    # --candidate_action resample, line 14 chooses the prompt, and the trajectory goes on
+                    # with a fresh action of that prompt's policy and its own next state.
+                    action = sample_action(take(mean, best), take(std, best), generator)    # [N, D]
+                    state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
+                else:
+                    # ... and the kept candidate's step is taken again with gradient, on its own drawn
+                    # z_t: the same numbers and gradients as one step with gradient on all N_c
+                    # candidates, but the backward pass runs on N rows instead of N_c * N (the return's
+                    # gradient is zero on the candidates thrown away; this halves the update's time).
+                    state = wm.rssm.imagine_step(state, take(action, best), sample=take(nxt["stoch"], best))
+            feats.append(wm.rssm.feat(state))
+            values.append(self.value(feats[-1]))
             # NOTE (not in the paper): reward and continue are predicted for the chosen candidate
             # only; the others' rewards are never used.
             rewards.append(wm.reward.mean(feats[-1]))

@@ -76,7 +76,7 @@ class Acting:
         self.state, self.prev_action = None, torch.zeros(1, self.action_dim, device=self.device)
         self.planner.reset()
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def __call__(self, obs, generator):
         is_first = torch.tensor([self.state is None], device=self.device)
         state = self.wm.rssm.initial(1) if self.state is None else self.state

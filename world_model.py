@@ -80,6 +80,18 @@ def mlp(inp, hidden, layers, out=None):
     return nn.Sequential(*mods)
 
 
+def softmax_short(x):
+    """softmax over the last axis, written out: exp(x - max) / sum exp(x - max).
+
+    The same numbers as x.softmax(-1). It is here for speed: on CPU, torch's softmax kernel is slow
+    when the softmax axis is as short as the K = 8 classes of a latent group (one thread, [4, 512, 8, 8]:
+    2.7 ms, against 0.66 ms for these four elementwise ops). The max is a constant shift (the result
+    does not depend on it), so no gradient is sent through it.
+    """
+    e = (x - x.amax(-1, keepdim=True).detach()).exp()
+    return e / e.sum(-1, keepdim=True)
+
+
 def gumbel_noise(like, generator=None):
     """-log(-log(U)), U ~ Uniform(0, 1), shaped like `like`: argmax(logits + noise) ~ Categorical(logits)."""
     u = torch.rand(like.shape, generator=generator, device=like.device).clamp_(1e-20, 1.0)
@@ -105,7 +117,7 @@ class TwoHotHead(nn.Module):
         return self.net(feat)                                          # [..., 255]
 
     def mean(self, feat):
-        return symexp((self.logits(feat).softmax(-1) * self.bins).sum(-1))  # [...]
+        return symexp(self.logits(feat).softmax(-1) @ self.bins)         # [...]: sum_k p_k bins_k
 
     def loss(self, feat, target):
         """-log p(target) under the two-hot likelihood; target [...] in raw (not symlog) units."""
@@ -166,7 +178,9 @@ class ConvDecoder(nn.Module):
 
 def categorical_kl(logits_p, logits_q):
     """KL(p || q) of G independent categoricals, summed over the groups: [..., G, K] -> [...]."""
-    logp, logq = logits_p.log_softmax(-1), logits_q.log_softmax(-1)
+    # x - logsumexp(x) is log_softmax(x); on CPU it is 3x faster for a K = 8 axis (see softmax_short)
+    logp = logits_p - logits_p.logsumexp(-1, keepdim=True)
+    logq = logits_q - logits_q.logsumexp(-1, keepdim=True)
     return (logp.exp() * (logp - logq)).sum(-1).sum(-1)
 
 
@@ -212,7 +226,13 @@ class LayerNormGRU(nn.Module):
         reset = torch.sigmoid(reset)
         cand = torch.tanh(reset * cand)
         update = torch.sigmoid(update - 1)     # -1: start by mostly keeping the old state
-        return update * cand + (1 - update) * h
+        return torch.lerp(h, cand, update)      # update * cand + (1 - update) * h, in one op
+
+
+def straight_through(onehot, logits):
+    """A one-hot sample [..., K] whose gradient is that of the probabilities exp(logits)."""
+    probs = logits.exp()
+    return onehot.detach() + (probs - probs.detach())   # brackets: the value stays exactly one-hot
 
 
 class RSSM(nn.Module):
@@ -235,7 +255,7 @@ class RSSM(nn.Module):
 
     def _dist(self, raw):
         """Raw network output [..., G*K] -> log-probs [..., G, K] with 1% uniform mixed in (unimix)."""
-        probs = raw.unflatten(-1, (self.groups, self.classes)).softmax(-1)
+        probs = softmax_short(raw.unflatten(-1, (self.groups, self.classes)))
         probs = (1 - self.unimix) * probs + self.unimix / self.classes
         return torch.log(probs)
 
@@ -246,9 +266,7 @@ class RSSM(nn.Module):
         # Gumbel-max draws exactly from Categorical(logits) and accepts a torch.Generator.
         noise = gumbel_noise(logits, generator) if noise is None else noise
         index = (logits + noise).argmax(-1)
-        onehot = F.one_hot(index, self.classes).to(logits.dtype)
-        probs = logits.exp()
-        return onehot + (probs - probs.detach())   # brackets: the value stays exactly one-hot
+        return straight_through(F.one_hot(index, self.classes).to(logits.dtype), logits)
 
     def initial(self, batch):
         """The learned initial state for `batch` sequences: h_0 = tanh(w), z_0 = mode of p(z | h_0)."""
@@ -276,18 +294,24 @@ class RSSM(nn.Module):
             h_t = core(x_t, h_{t-1})                            [..., D]   (LayerNormGRU)
         """
         # BEGIN ASSIGNMENT rssm_step
-        stoch = state["stoch"].flatten(-2).expand(*action.shape[:-1], -1)
-        x = self.img_in(torch.cat([stoch, action], -1))
+        # img_in's first layer W concat(z, a), computed as W_z z + W_a a (the same numbers): a state
+        # shared by N_c actions has W_z z computed once and broadcast, like W_h h in LayerNormGRU.
+        stoch = state["stoch"].flatten(-2)
+        w_z, w_a = self.img_in[0].weight.split([stoch.shape[-1], action.shape[-1]], -1)
+        x = self.img_in[1:](F.linear(stoch, w_z) + F.linear(action, w_a))
         return self.core(x, state["deter"])
         # END ASSIGNMENT rssm_step
 
-    def imagine_step(self, state, action, generator=None, shared_noise=False):
+    def imagine_step(self, state, action, generator=None, shared_noise=False, sample=None):
         """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...];
         with action [N_c, N, A], N_c next states of each state: [N_c, N, ...].
 
         shared_noise (with action [N_c, N, A]): the N_c samples of z_t use the same Gumbel noise
         (common random numbers). Each is still an exact sample of its own p(z_t | h_t), but two
         candidates differ only through their actions, not through the luck of their draws.
+        sample: a one-hot z_t already drawn for these inputs (by an earlier call without gradient,
+        focus.Focus.imagine): it is used instead of a new draw, with this call's straight-through
+        gradient, straight_through(sample, logprobs); nothing is drawn from the generator.
 
             h_t = self._deter_step(state, action)
             logprobs = self._dist(prior_net(h_t))              [..., G, K]   (p(z_t | h_t), unimix)
@@ -299,20 +323,23 @@ class RSSM(nn.Module):
         # BEGIN ASSIGNMENT rssm_step
         deter = self._deter_step(state, action)
         logits = self._dist(self.prior_net(deter))
+        if sample is not None:
+            return {"deter": deter, "stoch": straight_through(sample, logits), "logprobs": logits}
         noise = gumbel_noise(logits[0], generator) if shared_noise and action.dim() > 2 else None
         return {"deter": deter, "stoch": self._sample(logits, generator, noise), "logprobs": logits}
         # END ASSIGNMENT rssm_step
 
-    def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True):
+    def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True, noise=None):
         """One online step: (s_{t-1}, a_{t-1}, x_t) -> (posterior s_t, prior of s_t). Shapes [B, ...].
 
         The prior is returned as {deter, logprobs} only: the loss needs its distribution, not a sample
         (None with with_prior=False: `observe` computes the priors of all steps at once).
+        noise: the posterior sample's Gumbel noise [B, G, K], drawn here from `generator` when None.
 
             where is_first: s_{t-1} = the initial state, a_{t-1} = 0      (self._reset)
             h_t = self._deter_step(s_{t-1}, a_{t-1})
             prior:      {"deter": h_t, "logprobs": self._dist(prior_net(h_t))}
-            posterior:  logprobs = self._dist(post_net(concat(h_t, e_t))),  z_t = self._sample(logprobs, generator)
+            posterior:  logprobs = self._dist(post_net(concat(h_t, e_t))),  z_t = self._sample(logprobs, generator, noise)
                         {"deter": h_t, "stoch": z_t, "logprobs": logprobs}
         """
         # BEGIN ASSIGNMENT rssm_step
@@ -320,7 +347,7 @@ class RSSM(nn.Module):
         deter = self._deter_step(state, prev_action)
         prior = {"deter": deter, "logprobs": self._dist(self.prior_net(deter))} if with_prior else None
         logits = self._dist(self.post_net(torch.cat([deter, embed], -1)))
-        post = {"deter": deter, "stoch": self._sample(logits, generator), "logprobs": logits}
+        post = {"deter": deter, "stoch": self._sample(logits, generator, noise), "logprobs": logits}
         return post, prior
         # END ASSIGNMENT rssm_step
 
@@ -331,9 +358,13 @@ class RSSM(nn.Module):
         """
         B, T = embed.shape[:2]
         state = self.initial(B) if state is None else state
+        # The Gumbel noise of all T posterior samples in one draw: the same numbers as T draws of
+        # [B, G, K] in the loop (a generator gives the same stream either way), in fewer, larger ops.
+        noise = gumbel_noise(embed.new_empty(T, B, self.groups, self.classes), generator)
         posts = []
         for t in range(T):
-            state, _ = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], generator, with_prior=False)
+            state, _ = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], generator, with_prior=False,
+                                     noise=noise[t])
             posts.append(state)
         post = {k: torch.stack([s[k] for s in posts], 1) for k in posts[0]}    # [B, T, ...]
         # The prior p(z_t | h_t) depends on h_t alone, so it needs no loop: one batched call on all
@@ -366,7 +397,9 @@ class WorldModel(nn.Module):
         self.reward = TwoHotHead(F_, cfg.hidden, cfg.mlp_layers)       # r(h_t, z_t)
         self.cont = mlp(F_, cfg.hidden, cfg.mlp_layers, 1)             # c(h_t, z_t), Bernoulli logit
         self.cfg = cfg
-        self.opt = torch.optim.Adam(self.parameters(), lr=cfg.wm_lr, eps=cfg.wm_eps)
+        # fused=True: one kernel for all parameters instead of a few per tensor (the same Adam; on CPU,
+        # 0.45 ms against 1.4 ms per step for the tiny world model's 0.3M parameters)
+        self.opt = torch.optim.Adam(self.parameters(), lr=cfg.wm_lr, eps=cfg.wm_eps, fused=True)
 
     def embed(self, obs):
         return self.encoder(obs if self.pixels else symlog(obs))

@@ -195,7 +195,7 @@ def record_imagination(agent):
 def toy_action_dynamics(wm, cfg, D):
     """A world model whose next deterministic state is the action itself, h' = [a, 0...] (the latents
     stay as they are), and whose reward is the mean of that action."""
-    def imagine_step(state, action, generator=None, shared_noise=False):   # action [N_c, N, D], state [N, ...]
+    def imagine_step(state, action, generator=None, shared_noise=False, sample=None):   # action [N_c, N, D], state [N, ...]
         lead = action.shape[:-1]
         deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)
         return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
@@ -952,10 +952,12 @@ def test_imagine_passes_shared_noise_to_every_candidate_step(shared):
     wm, agent, post = make_models(cfg)
     flags = []
     real_step = wm.rssm.imagine_step
-    wm.rssm.imagine_step = lambda state, action, generator=None, shared_noise=False: (
-        flags.append((action.shape[0], shared_noise)) or real_step(state, action, generator, shared_noise))
+    wm.rssm.imagine_step = lambda state, action, generator=None, shared_noise=False, sample=None: (
+        flags.append((action.shape[0], shared_noise, sample is None)) or real_step(state, action, generator, shared_noise,
+                                                                                   sample))
     agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
-    assert flags == [(cfg.n_c, shared)] * cfg.horizon
+    # the calls that draw (sample=None); focus.py also takes the kept candidate's step again on its drawn z
+    assert [f[:2] for f in flags if f[2]] == [(cfg.n_c, shared)] * cfg.horizon
 
 
 @pytest.mark.imagine
