@@ -23,9 +23,8 @@ from typing import NamedTuple
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
-from world_model import TwoHotHead, gumbel_noise, mlp, symlog, twohot
+from world_model import TwoHotHead, gumbel_noise, linear_of_concat, mlp, symlog, twohot
 
 
 # ----------------------------------------------------------------------------------------------
@@ -331,12 +330,8 @@ class InteractionPolicy(nn.Module):
         """
         # BEGIN ASSIGNMENT preference_policy
         if self.use_prompt:
-            # The first layer's W concat(s, u), computed as W_s s + W_u u: the same numbers, but when the
-            # N_c prompts of a step share one state (feat [N, F], u [N_c, N, D]), W_s s is computed once
-            # for the N states and broadcast, not N_c times (Focus.imagine).
-            first = self.net[0]
-            w_s, w_u = first.weight.split([feat.shape[-1], u.shape[-1]], -1)
-            x = self.net[1:](F.linear(feat, w_s) + F.linear(u, w_u, first.bias))
+            # the N_c prompts of a step may share one state (feat [N, F], u [N_c, N, D]): linear_of_concat
+            x = self.net[1:](linear_of_concat(self.net[0], feat, u))
         else:
             x = self.net(feat)
         mean, std = x.chunk(2, -1)

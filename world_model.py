@@ -80,6 +80,20 @@ def mlp(inp, hidden, layers, out=None):
     return nn.Sequential(*mods)
 
 
+def linear_of_concat(layer, a, b):
+    """layer(concat(a, b)) for an nn.Linear, where a and b may differ in their leading dims.
+
+    Written as W_a a + W_b b (W = [W_a, W_b]) when they differ: then one of them is shared, e.g. a
+    state [N, .] by N_c candidate actions [N_c, N, .], and its product is computed once for N rows and
+    broadcast, not N_c times. With equal leading dims, one matrix multiply on the concatenation is
+    cheaper (the filter loop of the world model). The same numbers either way.
+    """
+    if a.shape[:-1] == b.shape[:-1]:
+        return layer(torch.cat([a, b], -1))
+    w_a, w_b = layer.weight.split([a.shape[-1], b.shape[-1]], -1)
+    return F.linear(a, w_a, layer.bias) + F.linear(b, w_b)
+
+
 def softmax_short(x):
     """softmax over the last axis, written out: exp(x - max) / sum exp(x - max).
 
@@ -218,10 +232,8 @@ class LayerNormGRU(nn.Module):
         self.norm = nn.LayerNorm(3 * deter)
 
     def forward(self, x, h):
-        # One linear layer on [x, h], written as W_x x + W_h h: the same numbers, but when N_c imagined
-        # candidates share one h (x [N_c, N, .], h [N, .]), W_h h is computed once and broadcast.
-        w_x, w_h = self.linear.weight.split([x.shape[-1], h.shape[-1]], -1)
-        gates = x @ w_x.T + h @ w_h.T                                     # [..., 3 * deter]
+        # N_c imagined candidates may share one h (x [N_c, N, .], h [N, .]): see linear_of_concat
+        gates = linear_of_concat(self.linear, x, h)                       # [..., 3 * deter]
         reset, cand, update = self.norm(gates).chunk(3, -1)
         reset = torch.sigmoid(reset)
         cand = torch.tanh(reset * cand)
@@ -294,11 +306,8 @@ class RSSM(nn.Module):
             h_t = core(x_t, h_{t-1})                            [..., D]   (LayerNormGRU)
         """
         # BEGIN ASSIGNMENT rssm_step
-        # img_in's first layer W concat(z, a), computed as W_z z + W_a a (the same numbers): a state
-        # shared by N_c actions has W_z z computed once and broadcast, like W_h h in LayerNormGRU.
-        stoch = state["stoch"].flatten(-2)
-        w_z, w_a = self.img_in[0].weight.split([stoch.shape[-1], action.shape[-1]], -1)
-        x = self.img_in[1:](F.linear(stoch, w_z) + F.linear(action, w_a))
+        # a state may be shared by N_c actions (z [N, .], a [N_c, N, .]): see linear_of_concat
+        x = self.img_in[1:](linear_of_concat(self.img_in[0], state["stoch"].flatten(-2), action))
         return self.core(x, state["deter"])
         # END ASSIGNMENT rssm_step
 

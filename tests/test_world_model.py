@@ -883,6 +883,52 @@ def test_two_updates_give_the_losses_of_commit_55544c0():
 
 
 @pytest.mark.rssm_step
+def test_imagine_step_on_a_given_sample_repeats_a_candidate_with_its_gradient():
+    """imagine_step(state, a, sample=z) with z drawn by an earlier call (here under no_grad, on N_c
+    candidates) gives the kept candidate's next state again, draws nothing, and passes the gradients
+    (into the action, the state and the networks) that taking it from the N_c with gradient passes."""
+    rssm = small_rssm(3, 5)
+    N, N_c = 6, 4
+    g = torch.Generator().manual_seed(0)
+    h = torch.randn(N, 16, generator=g, requires_grad=True)
+    state = {"deter": h, "stoch": F.one_hot(torch.randint(0, 5, (N, 3), generator=g), 5).float()}
+    action = (torch.rand(N_c, N, 2, generator=g) * 2 - 1).requires_grad_()
+    keep = torch.randint(0, N_c, (N,), generator=g)
+    rows = torch.arange(N)
+    weights = torch.randn(16 + 15, generator=g)
+    score = lambda s: (torch.cat([s["deter"], s["stoch"].flatten(-2)], -1) * weights).sum()
+
+    all_c = rssm.imagine_step(state, action, torch.Generator().manual_seed(1))     # with gradient on all N_c
+    kept = {k: v[keep, rows] for k, v in all_c.items()}
+    want = torch.autograd.grad(score(kept), [action, h, rssm.core.linear.weight])
+    with torch.no_grad():
+        drawn = rssm.imagine_step(state, action, torch.Generator().manual_seed(1))
+    gen = torch.Generator().manual_seed(7)
+    again = rssm.imagine_step(state, action[keep, rows], gen, sample=drawn["stoch"][keep, rows])
+    assert torch.equal(gen.get_state(), torch.Generator().manual_seed(7).get_state())   # nothing drawn
+    for k in ("deter", "stoch", "logprobs"):
+        torch.testing.assert_close(again[k], kept[k])
+    got = torch.autograd.grad(score(again), [action, h, rssm.core.linear.weight])
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+    assert want[0].abs().sum() > 0 and want[2].abs().sum() > 0
+
+
+def test_softmax_short_and_logsumexp_kl_equal_torch_softmax_with_gradients():
+    """The written-out softmax over the K latent classes (world_model.softmax_short) and the
+    logsumexp form of log_softmax in categorical_kl give torch's numbers and gradients."""
+    x = torch.randn(4, 7, 8, 8, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    w = torch.randn(4, 7, 8, 8, generator=torch.Generator().manual_seed(1))
+    got, want = world_model.softmax_short(x), x.softmax(-1)
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(torch.autograd.grad((got * w).sum(), x)[0], torch.autograd.grad((want * w).sum(), x)[0])
+    y = torch.randn(4, 7, 8, 8, generator=torch.Generator().manual_seed(2))
+    logp, logq = x.log_softmax(-1), y.log_softmax(-1)
+    kl_literal = (logp.exp() * (logp - logq)).sum((-2, -1))
+    torch.testing.assert_close(world_model.categorical_kl(x, y), kl_literal)
+
+
+@pytest.mark.rssm_step
 def test_shared_noise_candidates_differ_only_through_their_actions():
     """imagine_step with shared_noise: N_c candidates with identical actions draw identical z
     (independent noise does not); a single candidate's z equals candidate 0's z under independent noise."""
