@@ -277,6 +277,10 @@ SWEEP_SETS = {
     "focus_shared_noise": ["--shared_noise", "true"],
     # FOCUS: line 14 chooses the prompt, the trajectory continues with a fresh action of it (focus.Focus.imagine)
     "focus_resample": ["--candidate_action", "resample"],
+    # where FOCUS loses to its flat variant (walker_stand): the prompt as input without the choice among
+    # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
+    "focus_nc1": ["--n_c", "1"],
+    "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
