@@ -323,7 +323,8 @@ class InteractionPolicy(nn.Module):
             mean = tanh(m),   std = 0.9 * sigmoid(r + 2) + 0.1
 
         feat [..., F], u [..., D] -> (mean [..., D], std [..., D]); the leading dims of feat and u broadcast
-        (feat [N, F] with u [N_c, N, D] gives [N_c, N, D]).
+        (feat [N, F] with u [N_c, N, D] gives [N_c, N, D]; world_model.linear_of_concat does that for
+        the first layer, or expand feat before the concatenation: the same numbers).
 
         NOTE (not in the paper): the paper does not give the Normal's parameterisation; we use
         DreamerV3's: mean = tanh(.), std = 0.9 * sigmoid(. + 2) + 0.1 (in [0.1, 1], ~0.9 at start).

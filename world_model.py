@@ -304,6 +304,9 @@ class RSSM(nn.Module):
 
             x_t = img_in(concat(flatten(z_{t-1}), a_{t-1}))     [..., hidden]
             h_t = core(x_t, h_{t-1})                            [..., D]   (LayerNormGRU)
+
+        linear_of_concat(layer, a, b) gives a first layer of a concatenation whose parts broadcast
+        (z [N, .] against a [N_c, N, .]) without repeating z; expanding z first gives the same numbers.
         """
         # BEGIN ASSIGNMENT rssm_step
         # a state may be shared by N_c actions (z [N, .], a [N_c, N, .]): see linear_of_concat
