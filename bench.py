@@ -281,6 +281,8 @@ SWEEP_SETS = {
     # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
     "focus_nc1": ["--n_c", "1"],
     "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
+    # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
+    "focus_div_std_detach": ["--div_std", "detach"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],

@@ -482,7 +482,14 @@ class Focus(nn.Module):
                 "reward": torch.stack(rewards), "cont": torch.stack(conts),
                 "u": None if prompts[0] is None else torch.stack(prompts)}
         if self.use_prompt and N_c > 1:
-            traj["div"] = diversity_loss(first["mean"], first["std"], first["u"])   # Eq. 3
+            # NOTE (not in the paper): with --div_std detach, L_div's KLs see the std as a constant, so
+            # that the diversity term moves the means only. Maximising KL[pi_n || sg(pi_k)] over std_n
+            # has no bounded optimum: once a selected dimension's std is above the unselected one's,
+            # L_div pushes it further up. Measured at 50K frames on walker_stand (default flags, seeds
+            # 0 and 1): the std at the real states that start imagination is 0.86-0.90, the flat
+            # actor's 0.19, and the mean gradient of L_div on it points up on almost every element.
+            div_std = first["std"].detach() if self.cfg.div_std == "detach" else first["std"]
+            traj["div"] = diversity_loss(first["mean"], div_std, first["u"])            # Eq. 3
             traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4
             if self.cfg.div_cst_norm == "mean":
                 traj["div"] = per_pair_and_dim(traj["div"], N_c, self.action_dim)

@@ -1519,3 +1519,21 @@ def test_two_updates_give_the_numbers_of_commit_580524c(case):
         m.update(agent.update(wm, post, g))
         for k, v in want.items():
             assert m[k] == pytest.approx(v, rel=1e-4, abs=1e-7), (i, k)
+
+
+@pytest.mark.parametrize("div_std", ["grad", "detach"])
+def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
+    """--div_std detach: L_div of step 0 sends no gradient into the policy's std at step 0 (Eq. 3's
+    KLs see the std as a constant) but still into the means and, through u, the preference policy;
+    the value of L_div is unchanged. The default (grad) sends it into the std too."""
+    cfg = small_cfg(div_std=div_std)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    first = traj["first"]
+    g_mean, g_std, g_probs = torch.autograd.grad(traj["div"], [first["mean"], first["std"], first["probs"]],
+                                                 allow_unused=True, retain_graph=True)
+    assert g_mean.abs().sum() > 0 and g_probs.abs().sum() > 0
+    assert (g_std is None or g_std.abs().sum() == 0) == (div_std == "detach")
+    want = focus.per_pair_and_dim(diversity_loss(first["mean"], first["std"], first["u"]), cfg.n_c, ACTION_DIM)
+    torch.testing.assert_close(traj["div"], want)
