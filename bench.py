@@ -283,6 +283,7 @@ SWEEP_SETS = {
     "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
     # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
     "focus_div_std_detach": ["--div_std", "detach"],
+    "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
