@@ -571,6 +571,8 @@ class Focus(nn.Module):
             "value_error": (traj["value"][:-1] - ret).abs().mean().item(),
             "actor_grad_norm": actor_grad.item(), "critic_grad_norm": critic_grad.item(),
             "action_std": traj["action_std"].item(), "imag_value": traj["value"].mean().item(),
+            # the std at the real states imagination starts from: the std the agent acts with
+            "action_std_start": traj["first"]["std"].detach().mean().item(),
         }
         if self.use_prompt:
             freq = traj["first"]["u_units"].detach().round().mean((0, 1))      # [U] selection frequency

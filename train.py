@@ -243,7 +243,9 @@ def make_plots(logdir, unit_names, trace=None):
                      "return scale S": curve("return_scale")},
                     "Value calibration (first 100 decisions of each training episode)", "env frames",
                     "value", logdir / "plots" / "value_calibration.png")
-    plots.line_plot({"action std of pi_phi2": curve("action_std"), "prompt density": curve("prompt_density")},
+    plots.line_plot({"action std of pi_phi2, imagination": curve("action_std"),
+                     "action std at real states (step 0)": curve("action_std_start"),
+                     "prompt density": curve("prompt_density")},
                     "Policy: action std and share of control units selected", "env frames", "",
                     logdir / "plots" / "policy.png")
     if trace and trace["prompt"]:
