@@ -6,9 +6,12 @@
                                   # runs train.py for every (task, variant, seed), then tabulates and plots
     python bench.py random --tasks cartpole_balance humanoid_stand
                                   # return of uniform random actions on the evaluation seed (a baseline)
+    python bench.py probe runs/a runs/b
+                                  # trained runs: the policy's std per imagination step, and the gradient
+                                  # of each actor-loss term on the std at the real states
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
-The models are untrained: the cost of a planning call or an update does not depend on the weights.
+The models are untrained (except in probe): the cost of a planning call or an update does not depend on the weights.
 """
 import argparse
 import dataclasses
@@ -390,6 +393,63 @@ def bench_random(args):
     print(json.dumps(out))
 
 
+# ----------------------------------------------------------------------------------------------
+# probe: where a trained actor's std comes from (results/sweep.md)
+# ----------------------------------------------------------------------------------------------
+
+def bench_probe(args):
+    """Load runs' checkpoints, imagine from one replay batch, and print (1) pi_phi2's std at each
+    imagination step (step 0 = the real posterior states the agent acts from) and (2) the mean gradient
+    of each actor-loss term on the std of step 0 (d loss / d std < 0: gradient descent raises the std)."""
+    from config import load_config
+    from focus import actor_loss, frozen, imagination_weights, lambda_return
+    from train import build, load_checkpoint
+    out = {}
+    for run in args.runs:
+        cfg = load_config(f"{run}/config.json")
+        cfg = dataclasses.replace(cfg, device="cpu")
+        env = envs.make_env(cfg.task)
+        wm, agent, _ = build(cfg, env)
+        replay = Replay(cfg.replay_capacity)
+        gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator().manual_seed(0)}
+        load_checkpoint(f"{run}/checkpoint.pt", wm, agent, replay, gens)
+        env.close()
+        g = torch.Generator().manual_seed(args.seed)
+        batch = replay.sample(cfg.batch_size, cfg.batch_length, g)
+        with torch.no_grad():
+            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
+        start = {k: v.flatten(0, 1) for k, v in post.items()}
+        stds, policy = [], agent.policy
+        def recording_policy(feat, u):                       # records the std of every imagination step
+            mean, std = policy(feat, u)
+            stds.append(std.detach().mean().item())
+            return mean, std
+        agent.policy = recording_policy
+        with frozen(wm, agent.critic):
+            traj = agent.imagine(wm, start, g)
+            ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)
+        agent.policy = policy
+        weight, S, zero = imagination_weights(traj["cont"], cfg.gamma), agent.retnorm.scale(), traj["div"] * 0
+        terms = {"return": actor_loss(ret, S, ret * 0, weight, zero, zero, 0.0),
+                 "L_div": cfg.div_scale * traj["div"], "L_cst": cfg.cst_scale * traj["cst"]}
+        std0 = traj["first"]["std"]
+        grads = {}
+        for name, loss in terms.items():
+            g0 = (torch.autograd.grad(loss, std0, retain_graph=True, allow_unused=True)[0]
+                  if loss.requires_grad else None)
+            nonzero = None if g0 is None else g0[g0 != 0]
+            grads[name] = ((0.0, 0.0) if nonzero is None or nonzero.numel() == 0
+                           else (g0.mean().item(), (nonzero < 0).float().mean().item()))
+        print(f"{run}: std of pi_phi2 per imagination step (0 = real states): "
+              + " ".join(f"{x:.2f}" for x in stds[:cfg.horizon]))
+        for name, (mean_grad, share_up) in grads.items():
+            print(f"    {name:7s} mean d loss / d std_0 = {mean_grad:+.2e}   share of the elements it reaches that it pushes up: "
+                  f"{share_up:.2f}")
+        out[run] = {"std_by_step": [round(x, 3) for x in stds[:cfg.horizon]],
+                    **{f"grad_std0_{k}": v[0] for k, v in grads.items()}}
+    print(json.dumps(out))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -426,9 +486,12 @@ def main(argv=None):
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--action_repeat", type=int, default=2)
+    p = sub.add_parser("probe", help="a trained run's policy std per imagination step, and which loss term moves it")
+    p.add_argument("runs", nargs="+", help="run directories with checkpoint.pt and config.json")
+    p.add_argument("--seed", type=int, default=0, help="seed of the replay batch and the imagination")
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
-     "random": bench_random, "sweep": bench_sweep}[args.command](args)
+     "random": bench_random, "sweep": bench_sweep, "probe": bench_probe}[args.command](args)
 
 
 if __name__ == "__main__":
