@@ -287,6 +287,8 @@ SWEEP_SETS = {
     # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
     "focus_div_std_detach": ["--div_std", "detach"],
     "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
+    # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
+    "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
