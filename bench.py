@@ -265,27 +265,29 @@ def bench_learn(args):
 # them; the table in results/sweep.md names the commit and the flags of every row.
 SWEEP_SETS = {
     "defaults": [],                                                   # FOCUS
+    # FOCUS with Algorithm 1 line 14 and Eq. 3 as printed (the tiny preset's defaults before the std fix)
+    "focus_letter": ["--candidate_action", "keep", "--div_std", "grad"],
     "flat": ["--preference", "off"],                                  # DreamerV3's flat actor
     # DreamerV3's 2023 rates and discount (the tiny preset's defaults before the learning issue)
     "flat_dreamerv3_rates": ["--preference", "off", "--wm_lr", "1e-4", "--actor_lr", "3e-5", "--critic_lr", "3e-5",
                              "--gamma", "0.996996996996997"],
     # the walker_stand sweep of results/sweep.md (made while the actor's default was 1e-4)
-    "focus_actor1e4": ["--actor_lr", "1e-4"],
+    "focus_actor1e4": ["--actor_lr", "1e-4", "--candidate_action", "keep", "--div_std", "grad"],
     "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4"],
     "flat_actor1e4_slowreg01": ["--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1"],
     "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true"],
     "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4"],   # the same flags at an older commit
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
     # FOCUS with the current defaults (actor 3e-4): independent vs shared latent noise of the N_c candidates
-    "focus_shared_noise": ["--shared_noise", "true"],
+    "focus_shared_noise": ["--shared_noise", "true", "--candidate_action", "keep", "--div_std", "grad"],
     # FOCUS: line 14 chooses the prompt, the trajectory continues with a fresh action of it (focus.Focus.imagine)
-    "focus_resample": ["--candidate_action", "resample"],
+    "focus_resample": ["--candidate_action", "resample", "--div_std", "grad"],
     # where FOCUS loses to its flat variant (walker_stand): the prompt as input without the choice among
     # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
     "focus_nc1": ["--n_c", "1"],
-    "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
+    "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0", "--candidate_action", "keep"],
     # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
-    "focus_div_std_detach": ["--div_std", "detach"],
+    "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep"],
     "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
     # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],

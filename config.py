@@ -82,9 +82,14 @@ class Config:
     n_c: int = field(default=4, metadata={"help": "N_c: candidate prompts/actions per imagination step (forced to 1 with preference=off)"})
     div_scale: float = field(default=1.0, metadata={"help": "weight of the diversity loss L_div (Eq. 3)"})
     cst_scale: float = field(default=1.0, metadata={"help": "weight of the consistency loss L_cst (Eq. 4)"})
-    candidate_action: str = field(default="keep", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
+    # NOTE (not in the paper): the two defaults below depart from Algorithm 1 line 14 and from Eq. 3 as
+    # printed (the paper preset keeps both as printed). Together, not one alone, they bring the
+    # interaction policy's std at the real states it acts from down to the flat actor's level
+    # (walker_stand, 50K frames: 0.18-0.21 against 0.91 / 0.86 / 0.43 with the letter, flat 0.19), and
+    # FOCUS's return up on every seed: 352.7 +- 19.7 against 312.3 +- 47.4 (3 seeds; results/sweep.md).
+    candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
-    div_std: str = field(default="grad", metadata={"help": "L_div's gradient into the policy's std: grad (Eq. 3 literally) | detach (L_div moves the means only)"})
+    div_std: str = field(default="detach", metadata={"help": "L_div's gradient into the policy's std: grad (Eq. 3 literally) | detach (L_div moves the means only)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
@@ -126,6 +131,8 @@ PRESETS = {
         steps=8_000_000, prefill=5_000, obs="pixels",
         # DreamerV3's rates and discount (tuned for 10^4-10^6 updates; the tiny preset makes ~3,000)
         wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5, gamma=1 - 1 / 333,
+        # Algorithm 1 line 14 and Eq. 3 as printed (the tiny preset's departures are measured at its size only)
+        candidate_action="keep", div_std="grad",
         # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
         # a policy step is 2 frames, so 256 replayed steps per frame.
         train_ratio=256.0,

@@ -406,8 +406,8 @@ class Focus(nn.Module):
             line 12   one next state per action      s^n ~ p(s' | s_t, a^n)          wm.rssm.imagine_step
             line 14   keep the best candidate        n* = argmax_n v(s^n)             self.value, select_best, take
                       s_{t+1} = s^{n*}; record v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}) and sg(u^{n*})
-                      (cfg.candidate_action == "resample", a NOTE below: s_{t+1} comes from a fresh
-                      action of pi_phi2(sg(s_t), u^{n*}) instead; the default "keep" is the above)
+                      ("keep", Algorithm 1 as printed; the tiny preset's default "resample", a NOTE
+                      below: s_{t+1} comes from a fresh action of pi_phi2(sg(s_t), u^{n*}) instead)
             line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
                       divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
@@ -458,11 +458,12 @@ class Focus(nn.Module):
                     # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the
                     # best next state, so the action noise eps of the kept path is the noise the selection
                     # favoured, and the reparameterised gradient d V / d std = (d V / d a) eps is biased
-                    # upwards wherever V is still rising in a: the policy's std grows (measured, 40-50K
-                    # frames: FOCUS 0.23-0.57 on walker_stand and 0.97 on reacher_easy, the flat actor
-                    # 0.15-0.36 and 0.31; results/sweep.md). With
-                    # --candidate_action resample, line 14 chooses the prompt, and the trajectory goes on
-                    # with a fresh action of that prompt's policy and its own next state.
+                    # upwards wherever V is still rising in a (measured: `bench.py probe`, and a toy in
+                    # tests/test_focus.py). With --candidate_action resample (the tiny preset's default),
+                    # line 14 chooses the prompt, and the trajectory goes on with a fresh action of that
+                    # prompt's policy and its own next state. Alone it did not lower the std on
+                    # walker_stand (L_div holds it up, below); with --div_std detach it does
+                    # (results/sweep.md).
                     action = sample_action(take(mean, best), take(std, best), generator)    # [N, D]
                     state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
                 else:
@@ -482,12 +483,14 @@ class Focus(nn.Module):
                 "reward": torch.stack(rewards), "cont": torch.stack(conts),
                 "u": None if prompts[0] is None else torch.stack(prompts)}
         if self.use_prompt and N_c > 1:
-            # NOTE (not in the paper): with --div_std detach, L_div's KLs see the std as a constant, so
-            # that the diversity term moves the means only. Maximising KL[pi_n || sg(pi_k)] over std_n
-            # has no bounded optimum: once a selected dimension's std is above the unselected one's,
-            # L_div pushes it further up. Measured at 50K frames on walker_stand (default flags, seeds
-            # 0 and 1): the std at the real states that start imagination is 0.86-0.90, the flat
-            # actor's 0.19, and the mean gradient of L_div on it points up on almost every element.
+            # NOTE (not in the paper): with --div_std detach (the tiny preset's default), L_div's KLs
+            # see the std as a constant, so that the diversity term moves the means only. Maximising
+            # KL[pi_n || sg(pi_k)] over std_n has no bounded optimum: once a selected dimension's std is
+            # above the unselected one's, L_div pushes it further up. Measured at 50K frames on
+            # walker_stand with Eq. 3 as printed (3 seeds, `bench.py probe`): the std at the real states
+            # that start imagination is 0.91 / 0.86 / 0.43, the flat actor's 0.19 / 0.65 / 0.16, and
+            # L_div pushes it up on 80-88% of the elements it reaches. With this and
+            # --candidate_action resample, 0.18-0.21 (results/sweep.md).
             div_std = first["std"].detach() if self.cfg.div_std == "detach" else first["std"]
             traj["div"] = diversity_loss(first["mean"], div_std, first["u"])            # Eq. 3
             traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4

@@ -44,6 +44,15 @@ def test_defaults_are_tiny_preset():
     assert (cfg.div_cst_norm, cfg.smc_temp, cfg.smc_retnorm) == ("mean", 1.0, False)
 
 
+def test_tiny_departs_from_line_14_and_eq_3_and_the_paper_preset_keeps_them():
+    """The tiny preset resamples the kept candidate's action and detaches L_div's std (the NOTE in
+    config.py); the paper preset keeps Algorithm 1 line 14 and Eq. 3 as printed."""
+    tiny, _ = parse_args([])
+    paper, _ = parse_args(["--config", "paper"])
+    assert (tiny.candidate_action, tiny.div_std) == ("resample", "detach")
+    assert (paper.candidate_action, paper.div_std) == ("keep", "grad")
+
+
 def test_paper_preset():
     cfg, _ = parse_args(["--config", "paper"])
     expected = dict(steps=8_000_000, prefill=5_000, obs="pixels", train_ratio=256.0, batch_size=16,

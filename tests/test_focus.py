@@ -160,8 +160,10 @@ def critic_loss_literal(logits, target, slow_target, weight, bins, slow_scale):
 # ==============================================================================================
 
 def small_cfg(**kw):
+    # Algorithm 1 line 14 and Eq. 3 as printed unless a test asks for the tiny preset's departures
+    # (--candidate_action resample, --div_std detach): the tests below check the printed equations.
     base = dict(deter=32, hidden=32, stoch_groups=4, stoch_classes=4, horizon=5, imag_starts=0,
-                n_c=4, batch_size=4, batch_length=8)
+                n_c=4, batch_size=4, batch_length=8, candidate_action="keep", div_std="grad")
     base.update(kw)
     return dataclasses.replace(Config(), **base)
 
