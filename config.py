@@ -85,7 +85,8 @@ class Config:
     # NOTE (not in the paper): the two defaults below depart from Algorithm 1 line 14 and from Eq. 3 as
     # printed (the paper preset keeps both as printed). Together, not one alone, they bring the
     # interaction policy's std at the real states it acts from down to the flat actor's level
-    # (walker_stand, 50K frames: 0.18-0.21 against 0.91 / 0.86 / 0.43 with the letter, flat 0.19), and
+    # (walker_stand, 50K frames, seeds 0 / 1 / 2, `bench.py probe`: 0.21 / 0.40 / 0.22 against
+    # 0.91 / 0.86 / 0.43 with the letter; flat 0.19 / 0.65 / 0.16), and
     # FOCUS's return up on every seed: 352.7 +- 19.7 against 312.3 +- 47.4 (3 seeds; results/sweep.md).
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})

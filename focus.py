@@ -490,7 +490,7 @@ class Focus(nn.Module):
             # walker_stand with Eq. 3 as printed (3 seeds, `bench.py probe`): the std at the real states
             # that start imagination is 0.91 / 0.86 / 0.43, the flat actor's 0.19 / 0.65 / 0.16, and
             # L_div pushes it up on 80-88% of the elements it reaches. With this and
-            # --candidate_action resample, 0.18-0.21 (results/sweep.md).
+            # --candidate_action resample, 0.21 / 0.40 / 0.22 (results/sweep.md).
             div_std = first["std"].detach() if self.cfg.div_std == "detach" else first["std"]
             traj["div"] = diversity_loss(first["mean"], div_std, first["u"])            # Eq. 3
             traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4
