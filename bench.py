@@ -278,20 +278,20 @@ SWEEP_SETS = {
     "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true"],
     "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4"],   # the same flags at an older commit
     "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
-    # FOCUS with the current defaults (actor 3e-4): independent vs shared latent noise of the N_c candidates
+    # FOCUS (actor 3e-4, line 14 and Eq. 3 as printed): independent vs shared latent noise of the N_c candidates
     "focus_shared_noise": ["--shared_noise", "true", "--candidate_action", "keep", "--div_std", "grad"],
     # FOCUS: line 14 chooses the prompt, the trajectory continues with a fresh action of it (focus.Focus.imagine)
     "focus_resample": ["--candidate_action", "resample", "--div_std", "grad"],
+    # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
+    "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep"],
+    "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
+    # further candidates, not run yet
     # where FOCUS loses to its flat variant (walker_stand): the prompt as input without the choice among
     # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
     "focus_nc1": ["--n_c", "1"],
     "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0", "--candidate_action", "keep"],
-    # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
-    "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep"],
-    "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
     # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
-    # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
 }

@@ -414,8 +414,8 @@ class Focus(nn.Module):
         next states (imagine_step with shared_noise=cfg.shared_noise). Line 14's choice passes no
         gradient, so the N_c next states may be drawn under torch.no_grad and the kept candidate's step
         taken again with gradient on its drawn z (imagine_step(.., sample=z)): the same numbers as taking
-        it from the N_c with gradient, at a quarter of the backward work. Either form is correct. Use the helpers named above
-        for the samples: the tests replace them with deterministic stand-ins. With the preference
+        it from the N_c with gradient, at a quarter of the backward work. Either form is correct.
+        Use the helpers named above for the samples: the tests replace them with deterministic stand-ins. With the preference
         policy off, N_c = 1 (the candidate axis is kept, of size 1) and u is None.
 
         Returns a dict: feat [H+1, N, F] (s_0 = the start states), value [H+1, N], reward / cont
@@ -442,14 +442,14 @@ class Focus(nn.Module):
             if t == 0:                                                  # line 13: first step only
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
             stds.append(std.detach().mean())
-            # line 12: N_c next states from one batched prior step (state [N] shared by the N_c actions)
-            # NOTE (not in the paper): with --shared_noise the N_c candidates share the latent's sampling
-            # noise, so that line 14 picks the best action rather than the luckiest draw of the dynamics
-            # (independent draws make the chosen path optimistic: results/README.md, value calibration).
-            if N_c == 1:   # one candidate (the flat variant): nothing to choose
+            if N_c == 1:   # one candidate (the flat variant): line 12 once, nothing to choose
                 best = torch.zeros(s_t.shape[0], dtype=torch.long, device=s_t.device)
                 state = wm.rssm.imagine_step(state, action[0], generator)                   # [N, ...]
             else:
+                # line 12: N_c next states from one batched prior step (state [N] shared by the N_c actions)
+                # NOTE (not in the paper): with --shared_noise the N_c candidates share the latent's sampling
+                # noise, so that line 14 picks the best action rather than the luckiest draw of the dynamics
+                # (independent draws make the chosen path optimistic: results/README.md, value calibration).
                 # Which candidate to keep is decided without gradient (argmax passes none anyway) ...
                 with torch.no_grad():
                     nxt = wm.rssm.imagine_step(state, action, generator, shared_noise=self.cfg.shared_noise)  # [N_c, N, ...]
