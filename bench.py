@@ -285,6 +285,10 @@ SWEEP_SETS = {
     # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
     "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep"],
     "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
+    # the world model's rate: at 3e-4 its reward head on reacher_easy predicts the mean reward for the
+    # first ~3,000 updates (an offline fit on a run's replay), about the whole budget of a 50K run
+    "flat_wm1e3": ["--preference", "off", "--wm_lr", "1e-3"],
+    "focus_wm1e3": ["--wm_lr", "1e-3"],
     # further candidates, not run yet
     # where FOCUS loses to its flat variant (walker_stand): the prompt as input without the choice among
     # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
