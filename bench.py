@@ -9,9 +9,12 @@
     python bench.py probe runs/a runs/b
                                   # trained runs: the policy's std per imagination step, and the gradient
                                   # of each actor-loss term on the std at the real states
+    python bench.py wmfit runs/a --updates 3000 --set wm_lr=1e-3
+                                  # a fresh world model fitted on run a's replay: how many updates it takes
+                                  # to predict the reward (held-out episodes)
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
-The models are untrained (except in probe): the cost of a planning call or an update does not depend on the weights.
+The models are untrained (except in probe and wmfit): the cost of a planning call or an update does not depend on the weights.
 """
 import argparse
 import dataclasses
@@ -402,6 +405,25 @@ def bench_random(args):
 
 
 # ----------------------------------------------------------------------------------------------
+# probe and wmfit read a trained run
+# ----------------------------------------------------------------------------------------------
+
+def load_run(run):
+    """A trained run's (config, world model, agent, replay) from DIR/config.json and DIR/checkpoint.pt, on CPU."""
+    from config import load_config
+    from train import build as build_run, load_checkpoint
+    cfg = dataclasses.replace(load_config(f"{run}/config.json"), device="cpu")
+    env = envs.make_env(cfg.task)
+    wm, agent, _ = build_run(cfg, env)
+    env.close()
+    replay = Replay(cfg.replay_capacity)
+    gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator().manual_seed(0)}
+    load_checkpoint(f"{run}/checkpoint.pt", wm, agent, replay, gens)
+    return cfg, wm, agent, replay
+
+
+
+# ----------------------------------------------------------------------------------------------
 # probe: where a trained actor's std comes from (results/sweep.md)
 # ----------------------------------------------------------------------------------------------
 
@@ -409,19 +431,10 @@ def bench_probe(args):
     """Load runs' checkpoints, imagine from one replay batch, and print (1) pi_phi2's std at each
     imagination step (step 0 = the real posterior states the agent acts from) and (2) the mean gradient
     of each actor-loss term on the std of step 0 (d loss / d std < 0: gradient descent raises the std)."""
-    from config import load_config
     from focus import actor_loss, frozen, imagination_weights, lambda_return
-    from train import build, load_checkpoint
     out = {}
     for run in args.runs:
-        cfg = load_config(f"{run}/config.json")
-        cfg = dataclasses.replace(cfg, device="cpu")
-        env = envs.make_env(cfg.task)
-        wm, agent, _ = build(cfg, env)
-        replay = Replay(cfg.replay_capacity)
-        gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator().manual_seed(0)}
-        load_checkpoint(f"{run}/checkpoint.pt", wm, agent, replay, gens)
-        env.close()
+        cfg, wm, agent, replay = load_run(run)
         g = torch.Generator().manual_seed(args.seed)
         batch = replay.sample(cfg.batch_size, cfg.batch_length, g)
         with torch.no_grad():
@@ -457,6 +470,80 @@ def bench_probe(args):
                     **{f"grad_std0_{k}": v[0] for k, v in grads.items()}}
     print(json.dumps(out))
 
+
+
+# ----------------------------------------------------------------------------------------------
+# wmfit: how fast a fresh world model learns what the reward depends on (results/sweep.md)
+# ----------------------------------------------------------------------------------------------
+
+def world_model_report(wm, batch, generator):
+    """What a world model knows on a held-out [B, T] batch: the reward it predicts from the posterior
+    on steps with the batch's lowest and highest true reward, the open-loop reward error k = 1, 5, 15
+    prior steps after a posterior state (replayed actions), and per observation dimension the
+    reconstruction RMSE against that dimension's std (symlog space; a ratio near 1 = not represented)."""
+    from world_model import symlog
+    with torch.no_grad():
+        post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=generator)
+        feat, r = wm.rssm.feat(post), batch["reward"]
+        pred = wm.reward.mean(feat)
+        low, high = r <= r.min() + 1e-3, r >= r.max() - 1e-3
+        t0, errors = batch["obs"].shape[1] // 4, []
+        state = {k: v[:, t0] for k, v in post.items()}
+        for k in range(1, 16):
+            state = wm.rssm.imagine_step(state, batch["action"][:, t0 + k], generator=generator)
+            errors.append((wm.reward.mean(wm.rssm.feat(state)) - r[:, t0 + k]).abs().mean().item())
+        out = {"reward_mae": (pred - r).abs().mean().item(),
+               "pred_at_lowest": pred[low].mean().item(), "lowest": r.min().item(),
+               "pred_at_highest": pred[high].mean().item(), "highest": r.max().item(),
+               "open_loop_mae": [errors[0], errors[4], errors[14]]}
+        if not wm.pixels:
+            x = symlog(batch["obs"])
+            out["recon_rmse_over_std"] = (((wm.decoder(feat) - x) ** 2).mean((0, 1)).sqrt()
+                                          / x.std((0, 1)).clamp_min(1e-6)).tolist()
+    return out
+
+
+def bench_wmfit(args):
+    """Train a fresh world model (Eq. 8, flags of the run plus --set) on a trained run's replay, every 10th
+    episode held out, and print world_model_report on the held-out episodes as it learns."""
+    from world_model import WorldModel
+    overrides = {}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        field = {f.name: f for f in dataclasses.fields(Config)}.get(name)
+        if field is None or field.type not in (int, float):
+            raise SystemExit(f"--set {item!r}: expected NAME=NUMBER for a numeric field of Config")
+        overrides[name] = field.type(value)
+    cfg, _, _, full = load_run(args.run)
+    cfg = dataclasses.replace(cfg, **overrides)
+    train, held = Replay(10 ** 9), Replay(10 ** 9)
+    for i, ep in enumerate(full.episodes):
+        (held if i % 10 == 9 else train).add_episode(ep)
+    if held.num_episodes == 0:
+        raise SystemExit(f"{args.run}: {full.num_episodes} episodes in its replay, too few to hold every 10th out")
+    torch.manual_seed(args.seed)
+    env = envs.make_env(cfg.task)
+    wm = WorldModel(env.obs_shape, env.action_dim, cfg)
+    env.close()
+    g = torch.Generator().manual_seed(args.seed)
+    held_batch = held.sample(128, 64, torch.Generator().manual_seed(10_000 + args.seed))
+    print(f"{args.run}: fresh world model, {train.num_episodes} training / {held.num_episodes} held-out episodes, "
+          f"flags changed: {overrides or 'none'}")
+    print("| updates | reward MAE | pred at lowest r | pred at highest r | open-loop MAE k=1/5/15 | "
+          "recon RMSE / std per obs dim |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    rows, t0 = [], time.perf_counter()
+    for i in range(1, args.updates + 1):
+        wm.update(train.sample(cfg.batch_size, cfg.batch_length, g))
+        if i % args.every == 0 or i == args.updates:
+            rep = world_model_report(wm, held_batch, torch.Generator().manual_seed(1))
+            rows.append({"updates": i, **rep})
+            print(f"| {i} | {rep['reward_mae']:.3f} | {rep['pred_at_lowest']:.2f} (r={rep['lowest']:.2f}) | "
+                  f"{rep['pred_at_highest']:.2f} (r={rep['highest']:.2f}) | "
+                  + "/".join(f"{e:.3f}" for e in rep["open_loop_mae"]) + " | "
+                  + " ".join(f"{v:.2f}" for v in rep.get("recon_rmse_over_std", [])) + " |", flush=True)
+    print(f"{1000 * (time.perf_counter() - t0) / args.updates:.1f} ms per update with the reports")
+    print(json.dumps({"run": args.run, "set": overrides, "rows": rows}))
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -497,9 +584,16 @@ def main(argv=None):
     p = sub.add_parser("probe", help="a trained run's policy std per imagination step, and which loss term moves it")
     p.add_argument("runs", nargs="+", help="run directories with checkpoint.pt and config.json")
     p.add_argument("--seed", type=int, default=0, help="seed of the replay batch and the imagination")
+    p = sub.add_parser("wmfit", help="fit a fresh world model on a run's replay: how fast it learns what the reward needs")
+    p.add_argument("run", help="run directory with checkpoint.pt and config.json")
+    p.add_argument("--updates", type=int, default=3000)
+    p.add_argument("--every", type=int, default=1000, help="report every this many updates")
+    p.add_argument("--set", nargs="*", default=[], metavar="NAME=NUMBER", help="config changes, e.g. wm_lr=1e-3")
+    p.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
-     "random": bench_random, "sweep": bench_sweep, "probe": bench_probe}[args.command](args)
+     "random": bench_random, "sweep": bench_sweep, "probe": bench_probe,
+     "wmfit": bench_wmfit}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """bench.py learn and sweep --collect_only: the results tables are computed from finished runs only."""
 
 import json
+import math
 import statistics
 
 import bench
@@ -58,3 +59,40 @@ def test_sweep_table_final_auc_and_minutes_from_finished_runs(tmp_path, capsys):
     # final 300 and 100, AUC (mean of the evaluations) 200 and 100, 10 and 20 minutes
     assert "| 200.0 +- 100.0 | 150.0 +- 50.0 | 15.0 | 10.0 |" in row
     assert "`--preference off`" in row and "| 0 1 |" in row
+
+
+def test_world_model_report_measures_what_it_names():
+    """bench.py wmfit's report, on a world model whose reward head predicts a constant c and whose
+    decoder predicts 0: each column must then be a number we can write down."""
+    import torch
+    from config import Config
+    from world_model import WorldModel, symlog
+    cfg = Config(deter=16, hidden=16, stoch_groups=2, stoch_classes=3)
+    wm = WorldModel((3,), 2, cfg)
+    g = torch.Generator().manual_seed(0)
+    B, T = 4, 40
+    obs = torch.randn(B, T, 3, generator=g) * torch.tensor([0.1, 1.0, 5.0])
+    reward = (torch.rand(B, T, generator=g) < 0.3).float() * 2
+    batch = {"obs": obs, "action": torch.rand(B, T, 2, generator=g), "reward": reward,
+             "is_first": torch.zeros(B, T, dtype=torch.bool), "cont": torch.ones(B, T)}
+    c = 0.5
+    wm.reward.mean = lambda feat: torch.full(feat.shape[:-1], c)
+    with torch.no_grad():   # a decoder that predicts 0 for every dimension
+        wm.decoder[-1].weight.zero_()
+        wm.decoder[-1].bias.zero_()
+    rep = bench.world_model_report(wm, batch, torch.Generator().manual_seed(1))
+    assert math.isclose(rep["reward_mae"], (reward - c).abs().mean().item(), rel_tol=1e-5)
+    assert rep["pred_at_lowest"] == c and rep["pred_at_highest"] == c
+    assert (rep["lowest"], rep["highest"]) == (0.0, 2.0)
+    t0 = T // 4   # open loop from the posterior at t0, errors k = 1, 5 and 15 steps later
+    expected = [(reward[:, t0 + k] - c).abs().mean().item() for k in (1, 5, 15)]
+    assert all(math.isclose(a, b, rel_tol=1e-5) for a, b in zip(rep["open_loop_mae"], expected))
+    x = symlog(obs)
+    ratio = (x ** 2).mean((0, 1)).sqrt() / x.std((0, 1))
+    assert all(math.isclose(a, b, rel_tol=1e-5) for a, b in zip(rep["recon_rmse_over_std"], ratio.tolist()))
+
+
+def test_wmfit_refuses_a_bad_set(tmp_path):
+    import pytest
+    with pytest.raises(SystemExit, match="NAME=NUMBER"):
+        bench.main(["wmfit", str(tmp_path), "--set", "no_such_flag=1"])
