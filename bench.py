@@ -269,27 +269,31 @@ def bench_learn(args):
 SWEEP_SETS = {
     "defaults": [],                                                   # FOCUS
     # FOCUS with Algorithm 1 line 14 and Eq. 3 as printed (the tiny preset's defaults before the std fix)
-    "focus_letter": ["--candidate_action", "keep", "--div_std", "grad"],
+    "focus_letter": ["--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"],
     "flat": ["--preference", "off"],                                  # DreamerV3's flat actor
+    # The sets below that name --wm_lr 3e-4 were run while it was the tiny default (before the world
+    # model's 1e-3); they name it so that a rerun measures the same configuration.
+    "flat_wm3e4": ["--preference", "off", "--wm_lr", "3e-4"],
     # DreamerV3's 2023 rates and discount (the tiny preset's defaults before the learning issue)
     "flat_dreamerv3_rates": ["--preference", "off", "--wm_lr", "1e-4", "--actor_lr", "3e-5", "--critic_lr", "3e-5",
                              "--gamma", "0.996996996996997"],
     # the walker_stand sweep of results/sweep.md (made while the actor's default was 1e-4)
-    "focus_actor1e4": ["--actor_lr", "1e-4", "--candidate_action", "keep", "--div_std", "grad"],
-    "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4"],
-    "flat_actor1e4_slowreg01": ["--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1"],
-    "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true"],
-    "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4"],   # the same flags at an older commit
-    "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4"],
+    "focus_actor1e4": ["--actor_lr", "1e-4", "--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"],
+    "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4", "--wm_lr", "3e-4"],
+    "flat_actor1e4_slowreg01": ["--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1", "--wm_lr", "3e-4"],
+    "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true", "--wm_lr", "3e-4"],
+    "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4", "--wm_lr", "3e-4"],   # the same flags at an older commit
+    "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4", "--wm_lr", "3e-4"],
     # FOCUS (actor 3e-4, line 14 and Eq. 3 as printed): independent vs shared latent noise of the N_c candidates
-    "focus_shared_noise": ["--shared_noise", "true", "--candidate_action", "keep", "--div_std", "grad"],
+    "focus_shared_noise": ["--shared_noise", "true", "--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"],
     # FOCUS: line 14 chooses the prompt, the trajectory continues with a fresh action of it (focus.Focus.imagine)
-    "focus_resample": ["--candidate_action", "resample", "--div_std", "grad"],
+    "focus_resample": ["--candidate_action", "resample", "--div_std", "grad", "--wm_lr", "3e-4"],
     # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
-    "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep"],
-    "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample"],
-    # the world model's rate: at 3e-4 its reward head on reacher_easy predicts the mean reward for the
-    # first ~3,000 updates (an offline fit on a run's replay), about the whole budget of a 50K run
+    "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep", "--wm_lr", "3e-4"],
+    # (with wm_lr 3e-4: the tiny defaults from commit 5c3d08a until the world model's 1e-3)
+    "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample", "--wm_lr", "3e-4"],
+    # the world model's rate 1e-3 (the tiny default since): at 3e-4 its reward head on reacher_easy
+    # predicts the mean reward for the first ~3,000 updates (`bench.py wmfit`), a 50K run's whole budget
     "flat_wm1e3": ["--preference", "off", "--wm_lr", "1e-3"],
     "focus_wm1e3": ["--wm_lr", "1e-3"],
     # further candidates, not run yet

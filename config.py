@@ -26,13 +26,18 @@ import torch
 # Config and presets
 # =============================================================================================
 # Defaults are the `tiny` preset: humanoid on two CPU cores in minutes.
-# NOTE (not in the paper): its learning rates (3e-4 for the world model, actor and critic, TD-MPC2's) and gamma = 0.99
+# NOTE (not in the paper): its learning rates (1e-3 for the world model, 3e-4 for the actor and critic) and gamma = 0.99
 # differ from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more updates;
 # the tiny preset makes about 3,000 in 50K frames. With DreamerV3's values the mean imagined return
 # (the critic's target) was still 4-5 after 50K frames on walker_stand and cartpole_balance
 # (results/run_logs/commit_5d3265c), far below the discounted returns obtained there. gamma = 0.99
 # is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap. The actor's 3e-4
 # (not 1e-4) was chosen from the walker_stand sweep in results/sweep.md (one seed: 364 against 253 at 30K).
+# The world model's 1e-3 (not 3e-4): at 3e-4 a fresh world model fitted on a reacher_easy replay
+# still predicts the mean reward on rewarded and unrewarded steps alike after 2,000 updates and has
+# not learned where the target is (`python bench.py wmfit RUN`; results/sweep.md), so a 50K run's
+# ~3,000 updates end about when its reward model starts to work. With 1e-3 the flat variant is higher
+# on every seed of reacher_easy and walker_stand (results/README.md).
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
 # "8M frames"; with action_repeat=2 the agent makes half as many decisions.
 
@@ -65,7 +70,7 @@ class Config:
     stoch_classes: int = field(default=8, metadata={"help": "K: classes per categorical group"})
     mlp_layers: int = field(default=1, metadata={"help": "hidden layers of the MLPs (encoder, decoder, heads, actor, critic)"})
     cnn_depth: int = field(default=16, metadata={"help": "channels of the first CNN stage (doubled per stage; obs=pixels)"})
-    wm_lr: float = field(default=3e-4, metadata={"help": "world-model Adam learning rate (paper preset: DreamerV3's 1e-4)"})
+    wm_lr: float = field(default=1e-3, metadata={"help": "world-model Adam learning rate (paper preset: DreamerV3's 1e-4)"})
     wm_eps: float = field(default=1e-8, metadata={"help": "world-model Adam epsilon"})
     wm_clip: float = field(default=1000.0, metadata={"help": "world-model gradient-norm clip"})
     free_nats: float = field(default=1.0, metadata={"help": "free bits: KL clipped below at this many nats (Eq. 8)"})

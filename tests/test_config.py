@@ -39,8 +39,8 @@ def test_defaults_are_tiny_preset():
     assert args.resume is None and args.eval is None
     # a few tiny values the brief fixes
     assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 32.0, 128, 4, 64)
-    # the tiny preset's rates and discount (NOTE in train.py), not DreamerV3's
-    assert (cfg.wm_lr, cfg.actor_lr, cfg.critic_lr, cfg.gamma) == (3e-4, 3e-4, 3e-4, 0.99)
+    # the tiny preset's rates and discount (NOTE in config.py), not DreamerV3's
+    assert (cfg.wm_lr, cfg.actor_lr, cfg.critic_lr, cfg.gamma) == (1e-3, 3e-4, 3e-4, 0.99)
     assert (cfg.div_cst_norm, cfg.smc_temp, cfg.smc_retnorm) == ("mean", 1.0, False)
 
 

@@ -1508,7 +1508,7 @@ def test_two_updates_give_the_numbers_of_commit_580524c(case):
     flat variant, and the resample, shared-noise and Gumbel top-k paths."""
     changes = {"focus": {}, "flat": {"preference": "off"}, "resample": {"candidate_action": "resample"},
                "shared_noise": {"shared_noise": True}, "gumbel_topk": {"prompt": "gumbel_topk"}}[case]
-    cfg = small_cfg(**changes)
+    cfg = small_cfg(wm_lr=3e-4, **changes)   # the world model's rate at 580524c (the tiny default then)
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
     agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
