@@ -426,7 +426,6 @@ def load_run(run):
     return cfg, wm, agent, replay
 
 
-
 # ----------------------------------------------------------------------------------------------
 # probe: where a trained actor's std comes from (results/sweep.md)
 # ----------------------------------------------------------------------------------------------
@@ -473,7 +472,6 @@ def bench_probe(args):
         out[run] = {"std_by_step": [round(x, 3) for x in stds[:cfg.horizon]],
                     **{f"grad_std0_{k}": v[0] for k, v in grads.items()}}
     print(json.dumps(out))
-
 
 
 # ----------------------------------------------------------------------------------------------
@@ -526,9 +524,8 @@ def bench_wmfit(args):
     if held.num_episodes == 0:
         raise SystemExit(f"{args.run}: {full.num_episodes} episodes in its replay, too few to hold every 10th out")
     torch.manual_seed(args.seed)
-    env = envs.make_env(cfg.task)
-    wm = WorldModel(env.obs_shape, env.action_dim, cfg)
-    env.close()
+    first = full.episodes[0]   # the replay's shapes are the env's: no need to build the env again
+    wm = WorldModel(tuple(first["obs"].shape[1:]), first["action"].shape[1], cfg)
     g = torch.Generator().manual_seed(args.seed)
     held_batch = held.sample(128, 64, torch.Generator().manual_seed(10_000 + args.seed))
     print(f"{args.run}: fresh world model, {train.num_episodes} training / {held.num_episodes} held-out episodes, "
@@ -548,6 +545,7 @@ def bench_wmfit(args):
                   + " ".join(f"{v:.2f}" for v in rep.get("recon_rmse_over_std", [])) + " |", flush=True)
     print(f"{1000 * (time.perf_counter() - t0) / args.updates:.1f} ms per update with the reports")
     print(json.dumps({"run": args.run, "set": overrides, "rows": rows}))
+
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

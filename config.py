@@ -37,7 +37,7 @@ import torch
 # still predicts the mean reward on rewarded and unrewarded steps alike after 2,000 updates and has
 # not learned where the target is (`python bench.py wmfit RUN`; results/sweep.md), so a 50K run's
 # ~3,000 updates end about when its reward model starts to work. With 1e-3 the flat variant is higher
-# on every seed of reacher_easy and walker_stand (results/README.md).
+# on every seed of reacher_easy, walker_stand and cartpole_balance (3 seeds each; results/README.md).
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
 # "8M frames"; with action_repeat=2 the agent makes half as many decisions.
 

@@ -1,4 +1,5 @@
-"""bench.py learn and sweep --collect_only: the results tables are computed from finished runs only."""
+"""bench.py learn and sweep --collect_only: the results tables are computed from finished runs only;
+bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible."""
 
 import json
 import math
