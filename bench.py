@@ -300,7 +300,7 @@ SWEEP_SETS = {
     # where FOCUS loses to its flat variant (walker_stand): the prompt as input without the choice among
     # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
     "focus_nc1": ["--n_c", "1"],
-    "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0", "--candidate_action", "keep"],
+    "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
     # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
