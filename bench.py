@@ -301,6 +301,10 @@ SWEEP_SETS = {
     # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
     "focus_nc1": ["--n_c", "1"],
     "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
+    # L_div / L_cst without their gradient into the prompts (pi_phi1 learns from the return alone), and
+    # with L_div's alone (L_cst is smallest when every unit is selected)
+    "focus_div_cst_prompt_grad_none": ["--div_cst_prompt_grad", "none"],
+    "focus_div_cst_prompt_grad_div": ["--div_cst_prompt_grad", "div"],
     # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],

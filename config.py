@@ -96,6 +96,7 @@ class Config:
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
     div_std: str = field(default="detach", metadata={"help": "L_div's gradient into the policy's std: grad (Eq. 3 literally) | detach (L_div moves the means only)"})
+    div_cst_prompt_grad: str = field(default="both", metadata={"help": "which of L_div, L_cst send a gradient into the prompts u (pi_phi1): both (Section 3.3) | div | none"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
@@ -161,6 +162,7 @@ CHOICES = {
     "prompt": ("bernoulli", "gumbel_topk"),
     "planner": ("smc", "cem", "mppi", "policy"),
     "div_cst_norm": ("mean", "sum"),
+    "div_cst_prompt_grad": ("both", "div", "none"),
     "div_std": ("grad", "detach"),
     "candidate_action": ("keep", "resample"),
 }

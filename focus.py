@@ -441,6 +441,11 @@ class Focus(nn.Module):
             action = sample_action(mean, std, generator)                # [N_c, N, D]
             if t == 0:                                                  # line 13: first step only
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
+                if u is not None and self.cfg.div_cst_prompt_grad != "both":
+                    # the same (mean, std) with no path back to pi_phi1: u is the policy's input
+                    # too, so detaching the indicators of Eq. 3-4 alone would not cut it
+                    first["mean_sg_u"], first["std_sg_u"] = (
+                        x.expand(N_c, *x.shape[-2:]) for x in self.policy(s_t, u.detach()))
             stds.append(std.detach().mean())
             if N_c == 1:   # one candidate (the flat variant): line 12 once, nothing to choose
                 best = torch.zeros(s_t.shape[0], dtype=torch.long, device=s_t.device)
@@ -492,9 +497,17 @@ class Focus(nn.Module):
             # that start imagination is 0.91 / 0.86 / 0.43, the flat actor's 0.19 / 0.65 / 0.16, and
             # L_div pushes it up on 80-88% of the elements it reaches. With this and
             # --candidate_action resample, 0.21 / 0.40 / 0.22 (results/sweep.md).
-            div_std = first["std"].detach() if self.cfg.div_std == "detach" else first["std"]
-            traj["div"] = diversity_loss(first["mean"], div_std, first["u"])            # Eq. 3
-            traj["cst"] = consistency_loss(first["mean"], first["std"], first["u"])  # Eq. 4
+            # Section 3.3: "we do not stop the gradient at u_n" (--div_cst_prompt_grad both). With "div",
+            # L_cst reaches pi_phi1 no more; with "none", neither term does (u detached in the
+            # indicators and as the policy's input)
+            mode = self.cfg.div_cst_prompt_grad
+            div_args = ((first["mean"], first["std"], first["u"]) if mode in ("both", "div")
+                        else (first["mean_sg_u"], first["std_sg_u"], first["u"].detach()))
+            cst_args = ((first["mean"], first["std"], first["u"]) if mode == "both"
+                        else (first["mean_sg_u"], first["std_sg_u"], first["u"].detach()))
+            div_std = div_args[1].detach() if self.cfg.div_std == "detach" else div_args[1]
+            traj["div"] = diversity_loss(div_args[0], div_std, div_args[2])             # Eq. 3
+            traj["cst"] = consistency_loss(*cst_args)                                   # Eq. 4
             if self.cfg.div_cst_norm == "mean":
                 traj["div"] = per_pair_and_dim(traj["div"], N_c, self.action_dim)
                 traj["cst"] = per_pair_and_dim(traj["cst"], N_c, self.action_dim)

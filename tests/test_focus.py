@@ -1539,3 +1539,27 @@ def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
     assert (g_std is None or g_std.abs().sum() == 0) == (div_std == "detach")
     want = focus.per_pair_and_dim(diversity_loss(first["mean"], first["std"], first["u"]), cfg.n_c, ACTION_DIM)
     torch.testing.assert_close(traj["div"], want)
+
+
+@pytest.mark.parametrize("mode", ["both", "div", "none"])
+def test_div_cst_prompt_grad_chooses_which_term_reaches_the_preference_policy(mode):
+    """--div_cst_prompt_grad: with "both" (Section 3.3) L_div and L_cst each send a gradient through the
+    straight-through u into pi_phi1's probabilities; "div" keeps L_div's only, "none" neither. Both
+    terms keep their values and their gradients into the interaction policy in every mode."""
+    cfg = small_cfg(div_cst_prompt_grad=mode)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    first = traj["first"]
+    reaches, actor = {}, list(agent.actor.parameters())
+    for term in ("div", "cst"):
+        # every path into pi_phi1 (the indicators and the policy's input u) passes through probs
+        g_probs, *g_actor = torch.autograd.grad(traj[term], [first["probs"], *actor], allow_unused=True, retain_graph=True)
+        assert sum(g.abs().sum() for g in g_actor if g is not None) > 0, term
+        reaches[term] = g_probs is not None and bool(g_probs.abs().sum() > 0)
+    assert reaches == {"both": {"div": True, "cst": True}, "div": {"div": True, "cst": False},
+                       "none": {"div": False, "cst": False}}[mode]
+    u = first["u"].detach()
+    std = first["std"].detach() if cfg.div_std == "detach" else first["std"]
+    torch.testing.assert_close(traj["div"], focus.per_pair_and_dim(diversity_loss(first["mean"], std, u), cfg.n_c, ACTION_DIM))
+    torch.testing.assert_close(traj["cst"], focus.per_pair_and_dim(consistency_loss(first["mean"], first["std"], u), cfg.n_c, ACTION_DIM))
