@@ -437,7 +437,8 @@ def load_run(run):
 def bench_probe(args):
     """Load runs' checkpoints, imagine from one replay batch, and print (1) pi_phi2's std at each
     imagination step (step 0 = the real posterior states the agent acts from) and (2) the mean gradient
-    of each actor-loss term on the std of step 0 (d loss / d std < 0: gradient descent raises the std)."""
+    of each actor-loss term on the std of step 0 (d loss / d std < 0: gradient descent raises the std)
+    and (3), with prompts, on the preference policy's logits at step 0 (< 0: that unit gets selected more)."""
     from focus import actor_loss, frozen, imagination_weights, lambda_return
     out = {}
     for run in args.runs:
@@ -468,13 +469,29 @@ def bench_probe(args):
             nonzero = None if g0 is None else g0[g0 != 0]
             grads[name] = ((0.0, 0.0) if nonzero is None or nonzero.numel() == 0
                            else (g0.mean().item(), (nonzero < 0).float().mean().item()))
+        # (3) the same terms' pull on the prompts: the gradient on pi_phi1's output bias, one logit per unit
+        # (d loss / d bias < 0: gradient descent selects that unit more often)
+        prompt_grads = {}
+        if agent.use_prompt:
+            bias = agent.preference.net[-1].bias
+            for name, loss in terms.items():
+                gb = (torch.autograd.grad(loss, bias, retain_graph=True, allow_unused=True)[0]
+                      if loss.requires_grad else None)
+                prompt_grads[name] = (0.0, 0.0) if gb is None else (gb.mean().item(), (gb < 0).float().mean().item())
         print(f"{run}: std of pi_phi2 per imagination step (0 = real states): "
               + " ".join(f"{x:.2f}" for x in stds[:cfg.horizon]))
         for name, (mean_grad, share_up) in grads.items():
             print(f"    {name:7s} mean d loss / d std_0 = {mean_grad:+.2e}   share of the elements it reaches that it pushes up: "
                   f"{share_up:.2f}")
+        if prompt_grads:
+            density = traj["first"]["u_units"].detach().round().mean().item()
+            print(f"    prompt density at step 0: {density:.2f}")
+            for name, (mean_grad, share_up) in prompt_grads.items():
+                print(f"    {name:7s} mean d loss / d logit of pi_phi1 = {mean_grad:+.2e}   share of units it selects more: "
+                      f"{share_up:.2f}")
         out[run] = {"std_by_step": [round(x, 3) for x in stds[:cfg.horizon]],
-                    **{f"grad_std0_{k}": v[0] for k, v in grads.items()}}
+                    **{f"grad_std0_{k}": v[0] for k, v in grads.items()},
+                    **{f"grad_logit_{k}": v[0] for k, v in prompt_grads.items()}}
     print(json.dumps(out))
 
 

@@ -279,3 +279,27 @@ def test_value_calibration_is_the_discounted_return_from_each_acted_state():
     assert out["calib_value"] == pytest.approx(sum(values[:5]) / 5)
     # an episode of random actions (no values) has no calibration
     assert train.EpisodeRecorder(torch.zeros(3), 2).calibration(gamma) is None
+
+
+@pytest.mark.end_to_end
+def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, capsys):
+    """bench.py probe on a trained FOCUS run: each actor-loss term's gradient on pi_phi1's logits. With
+    Section 3.3's gradient paths (the run's default, --div_cst_prompt_grad both) L_div and L_cst pull on the
+    prompts; the same checkpoint read with --div_cst_prompt_grad none gives them exactly no pull, and
+    the return's pull is the same number both times."""
+    import shutil
+    import bench
+    other = tmp_path / "none"
+    shutil.copytree(finished_run, other)
+    cfg = json.loads((other / "config.json").read_text())
+    assert cfg["div_cst_prompt_grad"] == "both"
+    cfg["div_cst_prompt_grad"] = "none"
+    (other / "config.json").write_text(json.dumps(cfg))
+    bench.main(["probe", str(finished_run), str(other)])
+    text = capsys.readouterr().out
+    assert "mean d loss / d logit of pi_phi1" in text
+    out = json.loads(text.strip().splitlines()[-1])
+    both, none = out[str(finished_run)], out[str(other)]
+    assert both["grad_logit_L_div"] != 0 and both["grad_logit_L_cst"] != 0
+    assert none["grad_logit_L_div"] == 0 and none["grad_logit_L_cst"] == 0
+    assert both["grad_logit_return"] == pytest.approx(none["grad_logit_return"], rel=1e-5)
