@@ -96,6 +96,11 @@ class Config:
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
     div_std: str = field(default="detach", metadata={"help": "L_div's gradient into the policy's std: grad (Eq. 3 literally) | detach (L_div moves the means only)"})
+    # Section 3.3 lets L_div and L_cst train pi_phi1 through u (the default, "both"). Measured on walker_stand
+    # (50K, 3 seeds, results/sweep.md): their pull on pi_phi1's logits is 50-70x the return's and drives every
+    # prompt towards "select all" (density 0.96-0.98); with "none" the prompts stay sparse (0.26-0.34) and the
+    # std at the real states falls to the flat actor's, but the return changes within the noise and on
+    # reacher_easy the prompts can collapse the other way (density 0.01). So the default stays Section 3.3.
     div_cst_prompt_grad: str = field(default="both", metadata={"help": "which of L_div, L_cst send a gradient into the prompts u (pi_phi1): both (Section 3.3) | div | none"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
