@@ -409,7 +409,8 @@ class Focus(nn.Module):
                       ("keep", Algorithm 1 as printed; the tiny preset's default "resample", a NOTE
                       below: s_{t+1} comes from a fresh action of pi_phi2(sg(s_t), u^{n*}) instead)
             line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
-                      divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"
+                      divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"; which
+                      of them reach pi_phi1 through u: cfg.div_cst_prompt_grad (both, as Section 3.3)
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
         next states (imagine_step with shared_noise=cfg.shared_noise). Line 14's choice passes no
         gradient, so the N_c next states may be drawn under torch.no_grad and the kept candidate's step
@@ -501,13 +502,14 @@ class Focus(nn.Module):
             # L_cst reaches pi_phi1 no more; with "none", neither term does (u detached in the
             # indicators and as the policy's input)
             mode = self.cfg.div_cst_prompt_grad
-            div_args = ((first["mean"], first["std"], first["u"]) if mode in ("both", "div")
-                        else (first["mean_sg_u"], first["std_sg_u"], first["u"].detach()))
-            cst_args = ((first["mean"], first["std"], first["u"]) if mode == "both"
-                        else (first["mean_sg_u"], first["std_sg_u"], first["u"].detach()))
-            div_std = div_args[1].detach() if self.cfg.div_std == "detach" else div_args[1]
-            traj["div"] = diversity_loss(div_args[0], div_std, div_args[2])             # Eq. 3
-            traj["cst"] = consistency_loss(*cst_args)                                   # Eq. 4
+            with_u = (first["mean"], first["std"], first["u"])                           # into pi_phi1
+            without_u = (first.get("mean_sg_u"), first.get("std_sg_u"), first["u"].detach())
+            mean_d, std_d, u_d = with_u if mode in ("both", "div") else without_u
+            mean_c, std_c, u_c = with_u if mode == "both" else without_u
+            if self.cfg.div_std == "detach":
+                std_d = std_d.detach()
+            traj["div"] = diversity_loss(mean_d, std_d, u_d)                             # Eq. 3
+            traj["cst"] = consistency_loss(mean_c, std_c, u_c)                           # Eq. 4
             if self.cfg.div_cst_norm == "mean":
                 traj["div"] = per_pair_and_dim(traj["div"], N_c, self.action_dim)
                 traj["cst"] = per_pair_and_dim(traj["cst"], N_c, self.action_dim)
