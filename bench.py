@@ -296,16 +296,15 @@ SWEEP_SETS = {
     # predicts the mean reward for the first ~3,000 updates (`bench.py wmfit`), a 50K run's whole budget
     "flat_wm1e3": ["--preference", "off", "--wm_lr", "1e-3"],
     "focus_wm1e3": ["--wm_lr", "1e-3"],
-    # further candidates, not run yet
-    # where FOCUS loses to its flat variant (walker_stand): the prompt as input without the choice among
-    # candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
+    # where FOCUS loses to its flat variant (walker_stand, results/sweep.md): the prompt as input without the
+    # choice among candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
     "focus_nc1": ["--n_c", "1"],
     "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
     # L_div / L_cst without their gradient into the prompts (pi_phi1 learns from the return alone), and
     # with L_div's alone (L_cst is smallest when every unit is selected)
     "focus_div_cst_prompt_grad_none": ["--div_cst_prompt_grad", "none"],
     "focus_div_cst_prompt_grad_div": ["--div_cst_prompt_grad", "div"],
-    # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
+    # further candidates, not run yet: twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
