@@ -461,22 +461,19 @@ def bench_probe(args):
         terms = {"return": actor_loss(ret, S, ret * 0, weight, zero, zero, 0.0),
                  "L_div": cfg.div_scale * traj["div"], "L_cst": cfg.cst_scale * traj["cst"]}
         std0 = traj["first"]["std"]
-        grads = {}
-        for name, loss in terms.items():
-            g0 = (torch.autograd.grad(loss, std0, retain_graph=True, allow_unused=True)[0]
-                  if loss.requires_grad else None)
-            nonzero = None if g0 is None else g0[g0 != 0]
-            grads[name] = ((0.0, 0.0) if nonzero is None or nonzero.numel() == 0
-                           else (g0.mean().item(), (nonzero < 0).float().mean().item()))
+        def pull(loss, x, reached_only):
+            """(mean d loss / d x, share of the elements it pushes up, d < 0), over the elements the loss
+            reaches (nonzero gradient) when reached_only; (0, 0) when it reaches none."""
+            g = torch.autograd.grad(loss, x, retain_graph=True, allow_unused=True)[0] if loss.requires_grad else None
+            if g is None:
+                return 0.0, 0.0
+            counted = g[g != 0] if reached_only else g
+            return (0.0, 0.0) if counted.numel() == 0 else (g.mean().item(), (counted < 0).float().mean().item())
+        grads = {name: pull(loss, std0, reached_only=True) for name, loss in terms.items()}
         # (3) the same terms' pull on the prompts: the gradient on pi_phi1's output bias, one logit per unit
         # (d loss / d bias < 0: gradient descent selects that unit more often)
-        prompt_grads = {}
-        if agent.use_prompt:
-            bias = agent.preference.net[-1].bias
-            for name, loss in terms.items():
-                gb = (torch.autograd.grad(loss, bias, retain_graph=True, allow_unused=True)[0]
-                      if loss.requires_grad else None)
-                prompt_grads[name] = (0.0, 0.0) if gb is None else (gb.mean().item(), (gb < 0).float().mean().item())
+        prompt_grads = ({name: pull(loss, agent.preference.net[-1].bias, reached_only=False) for name, loss in terms.items()}
+                        if agent.use_prompt else {})
         print(f"{run}: std of pi_phi2 per imagination step (0 = real states): "
               + " ".join(f"{x:.2f}" for x in stds[:cfg.horizon]))
         for name, (mean_grad, share_up) in grads.items():
