@@ -304,6 +304,8 @@ SWEEP_SETS = {
     # with L_div's alone (L_cst is smallest when every unit is selected)
     "focus_div_cst_prompt_grad_none": ["--div_cst_prompt_grad", "none"],
     "focus_div_cst_prompt_grad_div": ["--div_cst_prompt_grad", "div"],
+    # pi_phi2 starts as the flat actor: its weights on the prompt u start at zero
+    "focus_prompt_zero_init": ["--prompt_input_init", "zero"],
     # Fig. 5a's "w/o planning" on the sweep's footing: the same FOCUS, trained and evaluated with the policy alone
     "focus_no_planning": ["--planner", "policy"],
     # further candidates, not run yet: twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)

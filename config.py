@@ -102,6 +102,12 @@ class Config:
     # std at the real states falls to the flat actor's, but the return changes within the noise and on
     # reacher_easy the prompts can collapse the other way (density 0.01). So the default stays Section 3.3.
     div_cst_prompt_grad: str = field(default="both", metadata={"help": "which of L_div, L_cst send a gradient into the prompts u (pi_phi1): both (Section 3.3) | div | none"})
+    # NOTE (not in the paper): the paper does not say how pi_phi2 is initialised. With "zero", the weights
+    # that read u in pi_phi2's first layer start at zero, so that the interaction policy starts as the
+    # flat actor (the same action whatever the prompt) and u's influence grows only where a loss asks for
+    # it; with "torch" (PyTorch's default init) every prompt shifts the first layer's pre-activations by
+    # as much as the latent's one-hot part does, a random perturbation per prompt from the first update.
+    prompt_input_init: str = field(default="torch", metadata={"help": "pi_phi2's weights on the prompt u at initialisation: torch (PyTorch's default) | zero"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
@@ -168,6 +174,7 @@ CHOICES = {
     "planner": ("smc", "cem", "mppi", "policy"),
     "div_cst_norm": ("mean", "sum"),
     "div_cst_prompt_grad": ("both", "div", "none"),
+    "prompt_input_init": ("torch", "zero"),
     "div_std": ("grad", "detach"),
     "candidate_action": ("keep", "resample"),
 }

@@ -314,6 +314,11 @@ class InteractionPolicy(nn.Module):
         super().__init__()
         self.use_prompt = use_prompt
         self.net = mlp(feat_dim + (action_dim if use_prompt else 0), cfg.hidden, cfg.mlp_layers, 2 * action_dim)
+        if use_prompt and cfg.prompt_input_init == "zero":
+            # the first layer reads concat(s, u): its last action_dim columns are the weights on u (a NOTE
+            # at the flag in config.py). They still get gradients (u is not zero), so they can grow.
+            with torch.no_grad():
+                self.net[0].weight[:, feat_dim:] = 0.0
 
     def forward(self, feat, u=None):  # Eq. 2, second half
         """pi_phi2(a | s, u): a diagonal Normal over the D action dimensions, conditioned on the prompt.
