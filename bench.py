@@ -304,6 +304,8 @@ SWEEP_SETS = {
     # with L_div's alone (L_cst is smallest when every unit is selected)
     "focus_div_cst_prompt_grad_none": ["--div_cst_prompt_grad", "none"],
     "focus_div_cst_prompt_grad_div": ["--div_cst_prompt_grad", "div"],
+    # Eq. 3-4's indicators as indicator functions (no gradient): u reaches pi_phi1 as the policy's input only
+    "focus_indicator_constant": ["--div_cst_indicator", "constant"],
     # pi_phi2 starts as the flat actor: its weights on the prompt u start at zero
     "focus_prompt_zero_init": ["--prompt_input_init", "zero"],
     # Fig. 5a's "w/o planning" on the sweep's footing: the same FOCUS, trained and evaluated with the policy alone

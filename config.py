@@ -108,6 +108,11 @@ class Config:
     # it; with "torch" (PyTorch's default init) every prompt shifts the first layer's pre-activations by
     # as much as the latent's one-hot part does, a random perturbation per prompt from the first update.
     prompt_input_init: str = field(default="torch", metadata={"help": "pi_phi2's weights on the prompt u at initialisation: torch (PyTorch's default) | zero"})
+    # Eq. 3-4 weigh each KL by indicators I(u = 1), I(u = 0). "st" reads them as u and 1 - u with the
+    # straight-through gradient, so that L_div / L_cst also move pi_phi1 by changing which pairs count
+    # (L_cst is smallest when every unit is selected). "constant" reads them as indicator functions, whose
+    # gradient is zero: u then reaches pi_phi1 as pi_phi2's input alone ("we do not stop the gradient at u_n").
+    div_cst_indicator: str = field(default="st", metadata={"help": "Eq. 3-4's indicators I(u=1), I(u=0): st (u with its straight-through gradient) | constant (sg(u): an indicator function has no gradient)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
@@ -175,6 +180,7 @@ CHOICES = {
     "div_cst_norm": ("mean", "sum"),
     "div_cst_prompt_grad": ("both", "div", "none"),
     "prompt_input_init": ("torch", "zero"),
+    "div_cst_indicator": ("st", "constant"),
     "div_std": ("grad", "detach"),
     "candidate_action": ("keep", "resample"),
 }

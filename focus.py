@@ -415,7 +415,9 @@ class Focus(nn.Module):
                       below: s_{t+1} comes from a fresh action of pi_phi2(sg(s_t), u^{n*}) instead)
             line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
                       divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"; which
-                      of them reach pi_phi1 through u: cfg.div_cst_prompt_grad (both, as Section 3.3)
+                      of them reach pi_phi1 through u: cfg.div_cst_prompt_grad (both, as Section 3.3),
+                      and whether through the indicators too: cfg.div_cst_indicator (st) or as the
+                      policy's input only (constant)
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
         next states (imagine_step with shared_noise=cfg.shared_noise). Line 14's choice passes no
         gradient, so the N_c next states may be drawn under torch.no_grad and the kept candidate's step
@@ -511,6 +513,10 @@ class Focus(nn.Module):
             without_u = (first.get("mean_sg_u"), first.get("std_sg_u"), first["u"].detach())
             mean_d, std_d, u_d = with_u if mode in ("both", "div") else without_u
             mean_c, std_c, u_c = with_u if mode == "both" else without_u
+            if self.cfg.div_cst_indicator == "constant":
+                # I(u = 1), I(u = 0) as indicator functions: constants, so u reaches pi_phi1 through the
+                # policy's input alone (a NOTE at the flag in config.py)
+                u_d, u_c = u_d.detach(), u_c.detach()
             if self.cfg.div_std == "detach":
                 std_d = std_d.detach()
             traj["div"] = diversity_loss(mean_d, std_d, u_d)                             # Eq. 3

@@ -1587,3 +1587,27 @@ def test_zero_prompt_input_init_starts_as_the_flat_actor_and_can_still_learn_to_
     (mean.sum() + std.sum()).backward()
     assert zero.net[0].weight.grad[:, feat_dim:].abs().sum() > 0                 # u can come to matter
     torch.testing.assert_close(zero.net[0].weight[:, :feat_dim], actor.net[0].weight[:, :feat_dim])  # s's weights as before
+
+
+@pytest.mark.parametrize("indicator", ["st", "constant"])
+def test_div_cst_indicator_chooses_whether_the_indicators_pass_a_gradient(indicator):
+    """--div_cst_indicator constant: Eq. 3-4's I(u = 1), I(u = 0) are indicator functions, constants, and
+    u reaches pi_phi1 only as the interaction policy's input; "st" reads them as u, 1 - u with the
+    straight-through gradient (more of a pull on pi_phi1). Values are the same either way."""
+    cfg = small_cfg(div_cst_indicator=indicator)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    first = traj["first"]
+    norm = lambda x: focus.per_pair_and_dim(x, cfg.n_c, ACTION_DIM)
+    for term, loss in (("div", diversity_loss), ("cst", consistency_loss)):
+        (got,) = torch.autograd.grad(traj[term], first["probs"], retain_graph=True)
+        # the literal constructions: indicators with and without their straight-through gradient
+        (through_input,) = torch.autograd.grad(norm(loss(first["mean"], first["std"], first["u"].detach())),
+                                               first["probs"], retain_graph=True)
+        (through_both,) = torch.autograd.grad(norm(loss(first["mean"], first["std"], first["u"])),
+                                              first["probs"], retain_graph=True)
+        assert through_input.abs().sum() > 0                           # the policy's input carries a pull
+        assert not torch.allclose(through_input, through_both)         # and the indicators another
+        torch.testing.assert_close(got, through_input if indicator == "constant" else through_both)
+        torch.testing.assert_close(traj[term], norm(loss(first["mean"], first["std"], first["u"].detach())))
