@@ -443,7 +443,10 @@ def bench_probe(args):
     """Load runs' checkpoints, imagine from one replay batch, and print (1) pi_phi2's std at each
     imagination step (step 0 = the real posterior states the agent acts from) and (2) the mean gradient
     of each actor-loss term on the std of step 0 (d loss / d std < 0: gradient descent raises the std)
-    and (3), with prompts, on the preference policy's logits at step 0 (< 0: that unit gets selected more)."""
+    and (3), with prompts, on the preference policy's logits at step 0 (< 0: that unit gets selected more),
+    and (4) pi_phi1's selection probability at each step and pi_phi2's std at step 0 and a later step
+    when every unit is selected and when none is: whether a wide policy is a matter of the prompt or of
+    the state."""
     from focus import actor_loss, frozen, imagination_weights, lambda_return
     out = {}
     for run in args.runs:
@@ -453,10 +456,12 @@ def bench_probe(args):
         with torch.no_grad():
             post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
         start = {k: v.flatten(0, 1) for k, v in post.items()}
-        stds, policy = [], agent.policy
+        stds, seen, policy = [], [], agent.policy
         def recording_policy(feat, u):                       # records the std of every imagination step
             mean, std = policy(feat, u)
-            stds.append(std.detach().mean().item())
+            if not seen or feat is not seen[-1]:             # a second pass on the same states (sg(u) at step 0) is the same step
+                stds.append(std.detach().mean().item())
+            seen.append(feat)
             return mean, std
         agent.policy = recording_policy
         with frozen(wm, agent.critic):
@@ -494,6 +499,19 @@ def bench_probe(args):
         out[run] = {"std_by_step": [round(x, 3) for x in stds[:cfg.horizon]],
                     **{f"grad_std0_{k}": v[0] for k, v in grads.items()},
                     **{f"grad_logit_{k}": v[0] for k, v in prompt_grads.items()}}
+        if agent.use_prompt:   # (4)
+            later = min(5, cfg.horizon - 1)
+            with torch.no_grad():
+                feat = traj["feat"][:-1].detach()                                               # [H, N, F]
+                p_select = torch.sigmoid(agent.preference.logits(feat)).mean((1, 2)).tolist()   # [H]
+                fixed = {name: [agent.policy(feat[t], feat.new_full((feat.shape[1], agent.action_dim), v))[1].mean().item()
+                                for t in (0, later)] for name, v in (("all", 1.0), ("none", 0.0))}
+            print("    P(select) of pi_phi1 per imagination step: " + " ".join(f"{x:.2f}" for x in p_select))
+            print(f"    std of pi_phi2 with every unit selected: step 0 {fixed['all'][0]:.2f}, step {later} {fixed['all'][1]:.2f}; "
+                  f"with none selected: step 0 {fixed['none'][0]:.2f}, step {later} {fixed['none'][1]:.2f}")
+            out[run].update({"p_select_by_step": [round(x, 3) for x in p_select],
+                             "std_select_all": [round(x, 3) for x in fixed["all"]],
+                             "std_select_none": [round(x, 3) for x in fixed["none"]]})
     print(json.dumps(out))
 
 

@@ -303,3 +303,8 @@ def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, c
     assert both["grad_logit_L_div"] != 0 and both["grad_logit_L_cst"] != 0
     assert none["grad_logit_L_div"] == 0 and none["grad_logit_L_cst"] == 0
     assert both["grad_logit_return"] == pytest.approx(none["grad_logit_return"], rel=1e-5)
+    # the same rollout both times: "none" runs the policy twice at step 0, which is still one step
+    assert both["std_by_step"] == none["std_by_step"] and len(both["std_by_step"]) == cfg["horizon"]
+    assert both["p_select_by_step"] == none["p_select_by_step"] and len(both["p_select_by_step"]) == cfg["horizon"]
+    assert len(both["std_select_all"]) == len(both["std_select_none"]) == 2
+    assert "P(select) of pi_phi1 per imagination step" in text
