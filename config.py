@@ -105,13 +105,19 @@ class Config:
     # NOTE (not in the paper): the paper does not say how pi_phi2 is initialised. With "zero", the weights
     # that read u in pi_phi2's first layer start at zero, so that the interaction policy starts as the
     # flat actor (the same action whatever the prompt) and u's influence grows only where a loss asks for
-    # it; with "torch" (PyTorch's default init) every prompt shifts the first layer's pre-activations by
-    # as much as the latent's one-hot part does, a random perturbation per prompt from the first update.
+    # it; with "torch" (PyTorch's default init) every prompt shifts the first layer's pre-activations by a
+    # random amount of the size of the latent's one-hot part (both are 0/1 inputs with weights of one scale).
+    # Measured on walker_stand (50K, 3 seeds, results/sweep.md): 450.2 +- 127.4 against 398.4 +- 41.0, one seed
+    # far above (+187, the others -57 and +26), the prompts as dense (0.94-0.97) and the std as wide as at
+    # the defaults: not a change of mechanism, so the default stays "torch".
     prompt_input_init: str = field(default="torch", metadata={"help": "pi_phi2's weights on the prompt u at initialisation: torch (PyTorch's default) | zero"})
     # Eq. 3-4 weigh each KL by indicators I(u = 1), I(u = 0). "st" reads them as u and 1 - u with the
     # straight-through gradient, so that L_div / L_cst also move pi_phi1 by changing which pairs count
     # (L_cst is smallest when every unit is selected). "constant" reads them as indicator functions, whose
     # gradient is zero: u then reaches pi_phi1 as pi_phi2's input alone ("we do not stop the gradient at u_n").
+    # Measured on walker_stand (50K, 3 seeds, results/sweep.md): with "constant" the prompts are less dense
+    # (0.55-0.83 against 0.96-0.98) but the return is the same within the noise (405.3 +- 59.3 against
+    # 398.4 +- 41.0), so the default stays "st".
     div_cst_indicator: str = field(default="st", metadata={"help": "Eq. 3-4's indicators I(u=1), I(u=0): st (u with its straight-through gradient) | constant (sg(u): an indicator function has no gradient)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})

@@ -1567,26 +1567,21 @@ def test_div_cst_prompt_grad_chooses_which_term_reaches_the_preference_policy(mo
 
 def test_zero_prompt_input_init_starts_as_the_flat_actor_and_can_still_learn_to_read_u():
     """--prompt_input_init zero: at initialisation pi_phi2(s, u) is the same for every prompt u (its
-    weights on u are zero), and those weights still get a gradient, so that u can come to matter. With
-    the default (torch), different prompts give different actions from the start."""
+    weights on u are zero, those on s as PyTorch drew them), and the weights on u still get a gradient,
+    so that u can come to matter. With the default (torch), different prompts act differently from the start."""
     feat_dim, gen = 12, torch.Generator().manual_seed(0)
     feat = torch.randn(5, feat_dim, generator=gen)
     u = (torch.rand(3, 5, ACTION_DIM, generator=gen) < 0.5).float()              # [N_c, N, D]
-    for init, same in (("zero", True), ("torch", False)):
+    actors = {}
+    for init in ("torch", "zero"):
         torch.manual_seed(0)
-        actor = focus.InteractionPolicy(feat_dim, ACTION_DIM, small_cfg(prompt_input_init=init))
+        actors[init] = actor = focus.InteractionPolicy(feat_dim, ACTION_DIM, small_cfg(prompt_input_init=init))
         mean, std = actor(feat, u)
-        assert torch.allclose(mean, mean[:1].expand_as(mean)) == same, init
-        assert torch.allclose(std, std[:1].expand_as(std)) == same, init
-    (mean.sum() + std.sum()).backward()
-    w_u = actor.net[0].weight.grad[:, feat_dim:]
-    assert w_u.abs().sum() > 0
-    torch.manual_seed(0)
-    zero = focus.InteractionPolicy(feat_dim, ACTION_DIM, small_cfg(prompt_input_init="zero"))
-    mean, std = zero(feat, u)
-    (mean.sum() + std.sum()).backward()
-    assert zero.net[0].weight.grad[:, feat_dim:].abs().sum() > 0                 # u can come to matter
-    torch.testing.assert_close(zero.net[0].weight[:, :feat_dim], actor.net[0].weight[:, :feat_dim])  # s's weights as before
+        same = torch.allclose(mean, mean[:1].expand_as(mean)) and torch.allclose(std, std[:1].expand_as(std))
+        assert same == (init == "zero"), init
+    (mean.sum() + std.sum()).backward()                                          # the zero-initialised one
+    assert actors["zero"].net[0].weight.grad[:, feat_dim:].abs().sum() > 0       # u can come to matter
+    torch.testing.assert_close(actors["zero"].net[0].weight[:, :feat_dim], actors["torch"].net[0].weight[:, :feat_dim])
 
 
 @pytest.mark.parametrize("indicator", ["st", "constant"])
