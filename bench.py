@@ -456,12 +456,12 @@ def bench_probe(args):
         with torch.no_grad():
             post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
         start = {k: v.flatten(0, 1) for k, v in post.items()}
-        stds, seen, policy = [], [], agent.policy
+        stds, last, policy = [], {"feat": None}, agent.policy
         def recording_policy(feat, u):                       # records the std of every imagination step
             mean, std = policy(feat, u)
-            if not seen or feat is not seen[-1]:             # a second pass on the same states (sg(u) at step 0) is the same step
+            if feat is not last["feat"]:                     # a second pass on the same states (sg(u) at step 0) is the same step
                 stds.append(std.detach().mean().item())
-            seen.append(feat)
+            last["feat"] = feat
             return mean, std
         agent.policy = recording_policy
         with frozen(wm, agent.critic):
