@@ -12,9 +12,12 @@
     python bench.py wmfit runs/a --updates 3000 --set wm_lr=1e-3
                                   # a fresh world model fitted on run a's replay: how many updates it takes
                                   # to predict the reward (held-out episodes)
+    python bench.py acfit runs/a --sets flat defaults --seeds 0 1 --updates 1500
+                                  # fresh actor-critics trained on run a's frozen world model and replay,
+                                  # then evaluated: is a run held back by its learner or by its data?
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
-The models are untrained (except in probe and wmfit): the cost of a planning call or an update does not depend on the weights.
+The models are untrained (except in probe, wmfit and acfit): the cost of a planning call or an update does not depend on the weights.
 """
 import argparse
 import dataclasses
@@ -588,6 +591,65 @@ def bench_wmfit(args):
     print(json.dumps({"run": args.run, "set": overrides, "rows": rows}))
 
 
+# ----------------------------------------------------------------------------------------------
+# acfit: is a run held back by its learner or by its data? (results/sweep.md)
+# ----------------------------------------------------------------------------------------------
+
+def fit_actor_critic(cfg, wm, replay, env, updates, seed, progress=False):
+    """A fresh actor and critic (cfg's agent, initialised with `seed`) trained for `updates` steps of
+    Eq. 5 in imagination on a frozen world model `wm`, from posterior states of `replay` batches.
+    The world model is never updated: every learner sees the same model and the same data.
+    -> (agent, list of the per-update metric dicts of Focus.update)."""
+    from tqdm import tqdm
+    from train import build as build_run
+    torch.manual_seed(seed)
+    _, agent, _ = build_run(cfg, env)          # the world model built with it is thrown away
+    gens = {"cpu": torch.Generator().manual_seed(seed), "model": torch.Generator().manual_seed(seed + 1)}
+    history = []
+    for _ in tqdm(range(updates), desc=f"acfit seed {seed}", disable=not progress, leave=False):
+        batch = replay.sample(cfg.batch_size, cfg.batch_length, gens["cpu"])
+        with torch.no_grad():   # posterior states of the batch, as a world-model update would give them
+            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=gens["model"])
+        history.append(agent.update(wm, post, gens["model"]))
+    return agent, history
+
+
+def bench_acfit(args):
+    """For each sweep set and seed, fit_actor_critic on a trained run's world model and replay, then
+    evaluate the learned agent in the environment with the policy alone and with SMC. Two learners on
+    the same model and data: a difference between them is the learner's; a run whose own learner and a
+    fresh flat learner reach the same return on its data was held back by its data (what it collected)."""
+    from config import parse_args
+    from train import run_eval
+    _, wm, _, replay = load_run(args.run)
+    wm.requires_grad_(False)
+    print(f"{args.run}: fresh actor-critics, {args.updates} updates each on its frozen world model and "
+          f"replay ({replay.num_episodes} episodes), {args.episodes} evaluation episodes")
+    print("| set | seed | imagined return (last 10%) | std at real states | prompt density | eval, policy | eval, SMC |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    rows = []
+    for name in args.sets:
+        for seed in args.seeds:
+            cfg, _ = parse_args(["--eval", args.run, *SWEEP_SETS[name], "--seed", str(seed), "--device", "cpu"])
+            env = envs.make_env(cfg.task)
+            agent, history = fit_actor_critic(cfg, wm, replay, env, args.updates, seed, progress=True)
+            env.close()
+            last = history[-max(1, len(history) // 10):]
+            mean = lambda k: statistics.fmean(h[k] for h in last) if k in last[0] else None
+            row = {"set": name, "seed": seed, "imag_return": mean("imag_return"),
+                   "action_std_start": mean("action_std_start"), "prompt_density": mean("prompt_density")}
+            for planner in ("policy", "smc"):
+                out = run_eval(dataclasses.replace(cfg, planner=planner, eval_episodes=args.episodes), wm, agent,
+                               torch.Generator().manual_seed(seed + 2))
+                row[f"eval_{planner}"], row[f"eval_{planner}_std"] = out["eval_return_mean"], out["eval_return_std"]
+            rows.append(row)
+            density = "-" if row["prompt_density"] is None else f"{row['prompt_density']:.2f}"
+            print(f"| {name} | {seed} | {row['imag_return']:.1f} | {row['action_std_start']:.2f} | {density} | "
+                  f"{row['eval_policy']:.1f} +- {row['eval_policy_std']:.1f} | {row['eval_smc']:.1f} +- {row['eval_smc_std']:.1f} |",
+                  flush=True)
+    print(json.dumps({"run": args.run, "updates": args.updates, "rows": rows}))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -633,10 +695,17 @@ def main(argv=None):
     p.add_argument("--every", type=int, default=1000, help="report every this many updates")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=NUMBER", help="config changes, e.g. wm_lr=1e-3")
     p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("acfit", help="fresh actor-critics trained on a run's frozen world model and replay: learner or data?")
+    p.add_argument("run", help="run directory with checkpoint.pt and config.json")
+    p.add_argument("--sets", nargs="+", default=["flat", "defaults"], choices=sorted(SWEEP_SETS),
+                   help="flag sets (bench.py sweep's) applied to the run's config for the fresh agent")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    p.add_argument("--updates", type=int, default=1500)
+    p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per planner")
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "probe": bench_probe,
-     "wmfit": bench_wmfit}[args.command](args)
+     "wmfit": bench_wmfit, "acfit": bench_acfit}[args.command](args)
 
 
 if __name__ == "__main__":

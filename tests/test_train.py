@@ -282,6 +282,36 @@ def test_value_calibration_is_the_discounted_return_from_each_acted_state():
 
 
 @pytest.mark.end_to_end
+def test_acfit_trains_fresh_learners_on_the_runs_frozen_world_model(finished_run, capsys):
+    """bench.py acfit: a fresh actor-critic learns in imagination on a trained run's world model and
+    replay and never changes that world model; the same seed gives the same learner; the command
+    evaluates each learner with the policy and with SMC and reports prompts only where there are any."""
+    import bench
+    import envs
+    cfg, wm, _, replay = bench.load_run(finished_run)
+    before = {k: v.clone() for k, v in wm.state_dict().items()}
+    env = envs.make_env(cfg.task)
+    agent, history = bench.fit_actor_critic(cfg, wm, replay, env, 3, seed=0)
+    _, history_again = bench.fit_actor_critic(cfg, wm, replay, env, 3, seed=0)
+    torch.manual_seed(0)
+    _, untrained, _ = train.build(cfg, env)   # the initialisation fit_actor_critic starts from
+    env.close()
+    assert all(torch.equal(before[k], v) for k, v in wm.state_dict().items()), "the world model moved"
+    assert [h["actor_loss"] for h in history] == [h["actor_loss"] for h in history_again]
+    assert any(not torch.equal(p, q) for p, q in zip(agent.actor.parameters(), untrained.actor.parameters()))
+    assert any(not torch.equal(p, q) for p, q in zip(agent.critic.parameters(), untrained.critic.parameters()))
+
+    bench.main(["acfit", str(finished_run), "--sets", "flat", "defaults", "--seeds", "0", "--updates", "2",
+                "--episodes", "1"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    flat, focus = out["rows"]
+    assert (flat["set"], focus["set"]) == ("flat", "defaults")
+    assert flat["prompt_density"] is None and 0.0 <= focus["prompt_density"] <= 1.0
+    for row in out["rows"]:
+        assert math.isfinite(row["eval_policy"]) and math.isfinite(row["eval_smc"]) and math.isfinite(row["imag_return"])
+
+
+@pytest.mark.end_to_end
 def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, capsys):
     """bench.py probe on a trained FOCUS run: each actor-loss term's gradient on pi_phi1's logits. With
     Section 3.3's gradient paths (the run's default, --div_cst_prompt_grad both) L_div and L_cst pull on the
