@@ -317,6 +317,8 @@ SWEEP_SETS = {
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
+    # L_div's KLs at unit std (bounded; Eq. 3's grow as 1 / std^2 while the policy sharpens)
+    "focus_div_std_unit": ["--div_std", "unit"],
 }
 
 

@@ -95,7 +95,7 @@ class Config:
     # FOCUS's return up on every seed: 352.7 +- 19.7 against 312.3 +- 47.4 (3 seeds; results/sweep.md).
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
-    div_std: str = field(default="detach", metadata={"help": "L_div's gradient into the policy's std: grad (Eq. 3 literally) | detach (L_div moves the means only)"})
+    div_std: str = field(default="detach", metadata={"help": "the std in L_div's KLs: grad (Eq. 3 literally) | detach (L_div moves the means only) | unit (std 1: KL = (m_n - m_k)^2 / 2, bounded)"})
     # Section 3.3 lets L_div and L_cst train pi_phi1 through u (the default, "both"). Measured on walker_stand
     # (50K, 3 seeds, results/sweep.md): their pull on pi_phi1's logits is 50-70x the return's and drives every
     # prompt towards "select all" (density 0.96-0.98); with "none" the prompts stay sparse (0.26-0.34) and the
@@ -187,7 +187,7 @@ CHOICES = {
     "div_cst_prompt_grad": ("both", "div", "none"),
     "prompt_input_init": ("torch", "zero"),
     "div_cst_indicator": ("st", "constant"),
-    "div_std": ("grad", "detach"),
+    "div_std": ("grad", "detach", "unit"),
     "candidate_action": ("keep", "resample"),
 }
 

@@ -1523,11 +1523,13 @@ def test_two_updates_give_the_numbers_of_commit_580524c(case):
             assert m[k] == pytest.approx(v, rel=1e-4, abs=1e-7), (i, k)
 
 
-@pytest.mark.parametrize("div_std", ["grad", "detach"])
+@pytest.mark.parametrize("div_std", ["grad", "detach", "unit"])
 def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
     """--div_std detach: L_div of step 0 sends no gradient into the policy's std at step 0 (Eq. 3's
     KLs see the std as a constant) but still into the means and, through u, the preference policy;
-    the value of L_div is unchanged. The default (grad) sends it into the std too."""
+    the value of L_div is unchanged. The default (grad) sends it into the std too. With "unit" the KLs
+    see std 1: L_div = -sum (m_n - m_k)^2 / 2 over the (selected, unselected) pairs, at most 2 per
+    pair and dimension, whatever the policy's std."""
     cfg = small_cfg(div_std=div_std)
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
@@ -1536,9 +1538,16 @@ def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
     g_mean, g_std, g_probs = torch.autograd.grad(traj["div"], [first["mean"], first["std"], first["probs"]],
                                                  allow_unused=True, retain_graph=True)
     assert g_mean.abs().sum() > 0 and g_probs.abs().sum() > 0
-    assert (g_std is None or g_std.abs().sum() == 0) == (div_std == "detach")
-    want = focus.per_pair_and_dim(diversity_loss(first["mean"], first["std"], first["u"]), cfg.n_c, ACTION_DIM)
+    assert (g_std is None or g_std.abs().sum() == 0) == (div_std != "grad")
+    std = torch.ones_like(first["std"]) if div_std == "unit" else first["std"]
+    want = focus.per_pair_and_dim(diversity_loss(first["mean"], std, first["u"]), cfg.n_c, ACTION_DIM)
     torch.testing.assert_close(traj["div"], want)
+    if div_std == "unit":
+        m, u = first["mean"], first["u"]
+        literal = sum(-u[n, :, i] * (1 - u[k, :, i]) * (m[n, :, i] - m[k, :, i]) ** 2 / 2
+                      for n in range(cfg.n_c) for k in range(cfg.n_c) for i in range(ACTION_DIM)).mean()
+        torch.testing.assert_close(traj["div"], literal / (cfg.n_c ** 2 * ACTION_DIM))
+        assert -2.0 <= traj["div"].item() <= 0.0
 
 
 @pytest.mark.parametrize("mode", ["both", "div", "none"])
