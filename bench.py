@@ -22,6 +22,7 @@ The models are untrained (except in probe, wmfit and acfit): the cost of a plann
 import argparse
 import dataclasses
 import json
+import shlex
 import statistics
 import sys
 import time
@@ -620,7 +621,10 @@ def bench_acfit(args):
     """For each sweep set and seed, fit_actor_critic on a trained run's world model and replay, then
     evaluate the learned agent in the environment with the policy alone and with SMC. Two learners on
     the same model and data: a difference between them is the learner's; a run whose own learner and a
-    fresh flat learner reach the same return on its data was held back by its data (what it collected)."""
+    fresh flat learner reach the same return on its data was held back by its data (what it collected).
+    A set's flags are applied on top of the run's own config.json (which fixes the sizes the world model
+    needs), so a set that names no flag keeps the run's flags: on a run trained with --n_c 1, "defaults"
+    is a learner with N_c = 1 too (add --extra "--n_c 4" for FOCUS's)."""
     from config import parse_args
     from train import run_eval
     _, wm, _, replay = load_run(args.run)
@@ -632,13 +636,14 @@ def bench_acfit(args):
     rows = []
     for name in args.sets:
         for seed in args.seeds:
-            cfg, _ = parse_args(["--eval", args.run, *SWEEP_SETS[name], "--seed", str(seed), "--device", "cpu"])
+            cfg, _ = parse_args(["--eval", args.run, *SWEEP_SETS[name], *shlex.split(args.extra),
+                                 "--seed", str(seed), "--device", "cpu"])
             env = envs.make_env(cfg.task)
             agent, history = fit_actor_critic(cfg, wm, replay, env, args.updates, seed, progress=True)
             env.close()
             last = history[-max(1, len(history) // 10):]
             mean = lambda k: statistics.fmean(h[k] for h in last) if k in last[0] else None
-            row = {"set": name, "seed": seed, "imag_return": mean("imag_return"),
+            row = {"set": name, "seed": seed, "n_c": agent.n_c, "imag_return": mean("imag_return"),
                    "action_std_start": mean("action_std_start"), "prompt_density": mean("prompt_density")}
             for planner in ("policy", "smc"):
                 out = run_eval(dataclasses.replace(cfg, planner=planner, eval_episodes=args.episodes), wm, agent,
@@ -700,10 +705,11 @@ def main(argv=None):
     p = sub.add_parser("acfit", help="fresh actor-critics trained on a run's frozen world model and replay: learner or data?")
     p.add_argument("run", help="run directory with checkpoint.pt and config.json")
     p.add_argument("--sets", nargs="+", default=["flat", "defaults"], choices=sorted(SWEEP_SETS),
-                   help="flag sets (bench.py sweep's) applied to the run's config for the fresh agent")
+                   help="flag sets (bench.py sweep's) applied on top of the run's own config for the fresh agent")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     p.add_argument("--updates", type=int, default=1500)
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per planner")
+    p.add_argument("--extra", default="", help='flags added to every set, e.g. --extra "--n_c 4"')
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "probe": bench_probe,

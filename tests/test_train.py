@@ -302,10 +302,11 @@ def test_acfit_trains_fresh_learners_on_the_runs_frozen_world_model(finished_run
     assert any(not torch.equal(p, q) for p, q in zip(agent.critic.parameters(), untrained.critic.parameters()))
 
     bench.main(["acfit", str(finished_run), "--sets", "flat", "defaults", "--seeds", "0", "--updates", "2",
-                "--episodes", "1"])
+                "--episodes", "1", "--extra", "--n_c 2"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     flat, focus = out["rows"]
     assert (flat["set"], focus["set"]) == ("flat", "defaults")
+    assert (flat["n_c"], focus["n_c"]) == (1, 2)   # --extra reaches every set; the flat actor keeps N_c = 1
     assert flat["prompt_density"] is None and 0.0 <= focus["prompt_density"] <= 1.0
     for row in out["rows"]:
         assert math.isfinite(row["eval_policy"]) and math.isfinite(row["eval_smc"]) and math.isfinite(row["imag_return"])
