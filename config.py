@@ -96,7 +96,7 @@ class Config:
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
     # NOTE (not in the paper): "unit" measures L_div's KLs at std 1, KL = (m_n - m_k)^2 / 2 (at most 2 per pair
-    # and dimension): Eq. 3's KL weighs a difference of means by 1 / std^2, which grows ~50x as the policy
+    # and dimension): Eq. 3's KL weighs a difference of means by 1 / std^2, which grows ~54x as the policy
     # sharpens while the return term stays normalised. On one walker_stand run's frozen model and data
     # (`bench.py acfit`, 2 seeds) a fresh FOCUS learner reaches 441 with it, 296 with "detach", 458 flat;
     # trained with it (50K, results/sweep.md) walker_stand 492.3 +- 29.9 (3 seeds) against 398.4 +- 41.0, but

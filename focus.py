@@ -522,10 +522,10 @@ class Focus(nn.Module):
             elif self.cfg.div_std == "unit":
                 # NOTE (not in the paper): L_div's KLs measured at unit std: KL = (m_n - m_k)^2 / 2, at
                 # most 2 per pair and dimension (the means are in [-1, 1]). Eq. 3's KL divides the mean
-                # difference by the other policy's variance, so as pi_phi2 sharpens (std 0.9 -> 0.1 over
-                # a run) the same difference weighs ~80x more, while the return term stays normalised
-                # by S: L_div's weight relative to the return grows over training (a NOTE at the flag
-                # in config.py has the measurements)
+                # difference by the other policy's variance, so as pi_phi2 sharpens (std at the real
+                # states 0.88 -> 0.12 over a flat walker_stand run) the same difference weighs ~54x more,
+                # while the return term stays normalised by S: L_div's weight relative to the return grows
+                # over training (a NOTE at the flag in config.py has the measurements)
                 std_d = torch.ones_like(std_d)
             traj["div"] = diversity_loss(mean_d, std_d, u_d)                             # Eq. 3
             traj["cst"] = consistency_loss(mean_c, std_c, u_c)                           # Eq. 4
