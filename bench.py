@@ -627,20 +627,19 @@ def bench_acfit(args):
     is a learner with N_c = 1 too (add --extra "--n_c 4" for FOCUS's)."""
     from config import parse_args
     from train import run_eval
-    _, wm, _, replay = load_run(args.run)
+    run_cfg, wm, _, replay = load_run(args.run)
     wm.requires_grad_(False)
     print(f"{args.run}: fresh actor-critics, {args.updates} updates each on its frozen world model and "
           f"replay ({replay.num_episodes} episodes), {args.episodes} evaluation episodes")
     print("| set | seed | imagined return (last 10%) | std at real states | prompt density | eval, policy | eval, SMC |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     rows = []
+    env = envs.make_env(run_cfg.task)   # sizes and control units for the fresh agents: the run's task for every set
     for name in args.sets:
         for seed in args.seeds:
             cfg, _ = parse_args(["--eval", args.run, *SWEEP_SETS[name], *shlex.split(args.extra),
                                  "--seed", str(seed), "--device", "cpu"])
-            env = envs.make_env(cfg.task)
             agent, history = fit_actor_critic(cfg, wm, replay, env, args.updates, seed, progress=True)
-            env.close()
             last = history[-max(1, len(history) // 10):]
             mean = lambda k: statistics.fmean(h[k] for h in last) if k in last[0] else None
             row = {"set": name, "seed": seed, "n_c": agent.n_c, "imag_return": mean("imag_return"),
@@ -654,6 +653,7 @@ def bench_acfit(args):
             print(f"| {name} | {seed} | {row['imag_return']:.1f} | {row['action_std_start']:.2f} | {density} | "
                   f"{row['eval_policy']:.1f} +- {row['eval_policy_std']:.1f} | {row['eval_smc']:.1f} +- {row['eval_smc_std']:.1f} |",
                   flush=True)
+    env.close()
     print(json.dumps({"run": args.run, "updates": args.updates, "rows": rows}))
 
 
