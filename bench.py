@@ -114,12 +114,16 @@ def bench_fixed(args, out):
           f"humanoid 67 obs / 21 action dims; device {args.device}, torch threads {torch.get_num_threads()}")
     print(f"{'variant':>8} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'ms act (smc)':>13}")
     for variant, changes in (("focus", {}), ("flat", {"preference": "off", "n_c": 1})):
-        cfg = Config(**{**FIXED, **changes, "device": args.device})
+        cfg = Config(**{**FIXED, **changes, "device": args.device, "compile": args.compile})
         torch.manual_seed(0)
         wm, agent = build(cfg, (67,), 21, args.device)
         replay = fake_replay((67,), 21)
         gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator(device=args.device).manual_seed(0)}
-        ms = [update(cfg, wm, agent, replay, gens, torch.device(args.device)) for _ in range(args.updates + 1)][1:]
+        ms = [update(cfg, wm, agent, replay, gens, torch.device(args.device)) for _ in range(args.updates + 1)]
+        if args.compile:   # the first update compiles the world-model loss (forward and backward)
+            print(f"{variant:>8}: first update (compiles the world-model loss) {ms[0]['ms_wm_update'] / 1000:.1f} s")
+            out[f"fixed_{variant}_s_compile"] = round(ms[0]["ms_wm_update"] / 1000, 1)
+        ms = ms[1:]
         wm_ms = statistics.median(m["ms_wm_update"] for m in ms)
         ac_ms = statistics.median(m["ms_ac_update"] for m in ms)
         from train import Acting
@@ -132,12 +136,12 @@ def bench_fixed(args, out):
 
 
 def bench_throughput(args):
-    out = {}
+    out = {"compile": args.compile}
     bench_fixed(args, out)
     print(f"device {args.device}, torch threads {torch.get_num_threads()}")
     print(f"{'size':>6} {'obs':>7} {'B x T':>7} {'starts':>7} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'updates/s':>10}")
     for name in args.sizes:
-        cfg = Config(**{**PRESETS[name], "device": args.device})
+        cfg = Config(**{**PRESETS[name], "device": args.device, "compile": args.compile})
         obs_shape = (3, 64, 64) if cfg.obs == "pixels" else (67,)
         torch.manual_seed(0)
         wm, agent = build(cfg, obs_shape, 21, args.device)
@@ -667,6 +671,7 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=20)
     p.add_argument("--sizes", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
     p.add_argument("--device", default="cpu")
+    p.add_argument("--compile", action="store_true", help="with --compile (torch.compile of the world-model loss)")
     p = sub.add_parser("learn", help="learning runs over tasks x variants x seeds, then a results table")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--variants", nargs="+", default=["focus", "dreamer"], choices=sorted(VARIANTS))

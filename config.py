@@ -51,6 +51,7 @@ class Config:
     units: str = field(default="action", metadata={"help": "control-unit grouping: action (one unit per action dim) | joint"})
     seed: int = field(default=0, metadata={"help": "random seed for torch and the environment"})
     device: str = field(default="cpu", metadata={"help": "torch device: cpu | cuda | cuda:N"})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the world-model loss (needs a C++ compiler on CPU; minutes to compile once)"})
     logdir: str = field(default="", metadata={"help": "output directory; empty = runs/<task>/<YYYYmmdd-HHMMSS>"})
     steps: int = field(default=20_000, metadata={"help": "total budget in env frames (simulator control steps), prefill included"})
     prefill: int = field(default=2_500, metadata={"help": "env frames of random-action episodes collected before training"})

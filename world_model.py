@@ -280,6 +280,13 @@ class RSSM(nn.Module):
         index = (logits + noise).argmax(-1)
         return straight_through(F.one_hot(index, self.classes).to(logits.dtype), logits)
 
+    def posterior_noise(self, B, T, like, generator=None):
+        """The Gumbel noise of all T posterior samples of a [B, T] filter, [T, B, G, K], in one draw.
+
+        The same numbers as T draws of [B, G, K] in the loop (a generator gives the same stream either
+        way), in fewer, larger ops. `like`: any tensor on the device (and of the dtype) to draw on."""
+        return gumbel_noise(like.new_empty(T, B, self.groups, self.classes), generator)
+
     def initial(self, batch):
         """The learned initial state for `batch` sequences: h_0 = tanh(w), z_0 = mode of p(z | h_0)."""
         deter = torch.tanh(self.h0).expand(batch, self.deter)
@@ -289,7 +296,10 @@ class RSSM(nn.Module):
 
     def _reset(self, state, prev_action, is_first):
         """Where is_first [B] is set, start from the initial state and a zero previous action."""
-        if not is_first.any():
+        # The check skips the work on the steps where no sequence starts (most of them). Under
+        # torch.compile (--compile) it is left out: a branch on a tensor's value would split the
+        # compiled graph at every step, and torch.where gives the same numbers either way.
+        if not torch.compiler.is_compiling() and not is_first.any():
             return state, prev_action
         init = self.initial(is_first.shape[0])
         pick = lambda new, old: torch.where(is_first.view(-1, *[1] * (old.dim() - 1)), new, old)
@@ -363,16 +373,15 @@ class RSSM(nn.Module):
         return post, prior
         # END ASSIGNMENT rssm_step
 
-    def observe(self, embed, action, is_first, state=None, generator=None):
+    def observe(self, embed, action, is_first, state=None, generator=None, noise=None):
         """Filter a [B, T] sequence. action[:, t] is a_{t-1}, the action that led to x_t.
 
-        Returns (posterior, prior) dicts of [B, T, ...] tensors.
+        noise: the Gumbel noise of the T posterior samples [T, B, G, K] (posterior_noise), drawn
+        here from `generator` when None. Returns (posterior, prior) dicts of [B, T, ...] tensors.
         """
         B, T = embed.shape[:2]
         state = self.initial(B) if state is None else state
-        # The Gumbel noise of all T posterior samples in one draw: the same numbers as T draws of
-        # [B, G, K] in the loop (a generator gives the same stream either way), in fewer, larger ops.
-        noise = gumbel_noise(embed.new_empty(T, B, self.groups, self.classes), generator)
+        noise = self.posterior_noise(B, T, embed, generator) if noise is None else noise
         posts = []
         for t in range(T):
             state, _ = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], generator, with_prior=False,
@@ -422,6 +431,43 @@ class WorldModel(nn.Module):
     def loss(self, batch):  # Eq. 8
         """Eq. 8 on a [B, T] batch -> (loss, posterior states [B, T, ...], metrics dict of floats).
 
+        The equation itself is in `terms`; this draws the filter's random numbers and reads the metrics.
+        The Gumbel noise is drawn here, outside `terms`, so that `terms` is a pure function of its
+        tensors, which torch.compile can turn into one graph (--compile; a torch.Generator inside a
+        compiled function would split it). The same numbers as drawing it inside the filter.
+        """
+        B, T = batch["reward"].shape
+        noise = self.rssm.posterior_noise(B, T, batch["reward"])
+        out = self._terms_fn()(batch["obs"], batch["action"], batch["reward"], batch["cont"], batch["is_first"], noise)
+        with torch.no_grad():
+            post, prior = out["post"], out["prior"]
+            metrics = {
+                "wm_loss": out["loss"].item(), "wm_pred": out["pred"].item(), "wm_dyn": out["dyn"].item(),
+                "wm_rep": out["rep"].item(),
+                "wm_kl": categorical_kl(post["logprobs"], prior["logprobs"]).mean().item(),
+                "wm_recon": out["recon"].mean().item(), "wm_reward_nll": out["rew"].mean().item(),
+                "wm_cont_nll": out["con"].mean().item(),
+                "wm_reward_mae": (self.reward.mean(self.rssm.feat(post)) - batch["reward"]).abs().mean().item(),
+            }
+        return out["loss"], post, metrics
+
+    def _terms_fn(self):
+        """`terms`, or with --compile its torch.compile'd form (made on the first call, then reused).
+
+        Why it is faster: the filter's 32 steps are ~40 small operations each (GRU, LayerNorm, SiLU,
+        softmax over 8 classes, unimix, sampling) whose cost on a CPU is mostly per-operation
+        overhead; compiled, each step's elementwise chain becomes a few fused loops, forward and
+        backward. The shapes are fixed in training (dynamic=False): one compile per batch shape.
+        """
+        if not self.cfg.compile:
+            return self.terms
+        if self.__dict__.get("_compiled_terms") is None:
+            self.__dict__["_compiled_terms"] = torch.compile(self.terms, dynamic=False)
+        return self.__dict__["_compiled_terms"]
+
+    def terms(self, obs, action, reward, cont, is_first, noise):
+        """Eq. 8's terms on a [B, T] batch (noise: the filter's Gumbel noise, RSSM.posterior_noise):
+
             recon_t = sum_i (g(s_t)_i - symlog(x_t)_i)^2            state vectors (DreamerV3 symlog-MSE)
                     = sum_{c,h,w} (g(s_t) - x_t / 255)^2            images (unit-variance Gaussian)
             rew_t   = -ln p(r_t | s_t)                              self.reward.loss (two-hot)
@@ -430,11 +476,10 @@ class WorldModel(nn.Module):
             dyn, rep = kl_losses(posterior log-probs, prior log-probs, free_nats)
             loss    = pred_scale * pred + dyn_scale * dyn + rep_scale * rep     (1, 0.5, 0.1)
 
-        The solution defines recon, rew, con ([B, T] each), pred, dyn, rep and loss: the metrics
-        below read them.
+        The solution defines recon, rew, con ([B, T] each), pred, dyn, rep and loss: the returned
+        dict reads them.
         """
-        obs, action, reward, cont = batch["obs"], batch["action"], batch["reward"], batch["cont"]
-        post, prior = self.rssm.observe(self.embed(obs), action, batch["is_first"])
+        post, prior = self.rssm.observe(self.embed(obs), action, is_first, noise=noise)
         feat = self.rssm.feat(post)                                    # [B, T, F]
 
         # BEGIN ASSIGNMENT world_model_loss
@@ -453,15 +498,8 @@ class WorldModel(nn.Module):
         loss = self.cfg.pred_scale * pred + self.cfg.dyn_scale * dyn + self.cfg.rep_scale * rep
         # END ASSIGNMENT world_model_loss
 
-        with torch.no_grad():
-            metrics = {
-                "wm_loss": loss.item(), "wm_pred": pred.item(), "wm_dyn": dyn.item(), "wm_rep": rep.item(),
-                "wm_kl": categorical_kl(post["logprobs"], prior["logprobs"]).mean().item(),
-                "wm_recon": recon.mean().item(), "wm_reward_nll": rew.mean().item(),
-                "wm_cont_nll": con.mean().item(),
-                "wm_reward_mae": (self.reward.mean(feat) - reward).abs().mean().item(),
-            }
-        return loss, post, metrics
+        return {"loss": loss, "pred": pred, "dyn": dyn, "rep": rep, "recon": recon, "rew": rew, "con": con,
+                "post": post, "prior": prior}
 
     def update(self, batch):
         """One Adam step on Eq. 8 (lr 1e-4, eps 1e-8, global-norm clip 1000, as DreamerV3)."""

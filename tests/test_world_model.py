@@ -8,6 +8,7 @@ match the literal reference. Select the assignment tests with `-m symlog_twohot`
 
 import dataclasses
 import math
+import shutil
 import time
 
 import pytest
@@ -880,6 +881,32 @@ def test_two_updates_give_the_losses_of_commit_55544c0():
         _, m = wm.update(batch)
         for k, v in want.items():
             assert m[k] == pytest.approx(v, rel=1e-5), k
+
+
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                    reason="torch.compile on CPU needs a C++ compiler")
+def test_compiled_world_model_loss_gives_the_eager_numbers():
+    """--compile (torch.compile of WorldModel.terms) changes no number: two seeded updates of a compiled
+    and an eager copy of one model give the same losses and gradient norms, to float tolerance (the
+    compiler may reorder sums). A sequence restarts mid-batch, so the compiled filter's reset (torch.where
+    at every step, no branch on is_first) is exercised too."""
+    B, T = 3, 5    # short: the compiler unrolls the filter loop, and its time grows with T
+    g = torch.Generator().manual_seed(0)
+    batch = dict(obs=torch.randn(B, T, 5, generator=g), action=torch.rand(B, T, 3, generator=g) * 2 - 1,
+                 reward=torch.randn(B, T, generator=g), is_first=torch.zeros(B, T, dtype=torch.bool),
+                 cont=torch.ones(B, T))
+    batch["is_first"][:, 0] = True
+    batch["is_first"][1, 3] = True
+    runs = {}
+    for compile_ in (False, True):
+        torch.manual_seed(0)
+        wm = WorldModel((5,), 3, small_cfg(compile=compile_))
+        torch.manual_seed(1)
+        runs[compile_] = [wm.update(batch)[1] for _ in range(2)]
+    for eager, compiled in zip(runs[False], runs[True]):
+        for k in ("wm_loss", "wm_recon", "wm_reward_nll", "wm_kl", "wm_grad_norm"):
+            assert compiled[k] == pytest.approx(eager[k], rel=1e-4), k
+    assert runs[True][0]["wm_loss"] != runs[True][1]["wm_loss"]      # the first step changed the model
 
 
 @pytest.mark.rssm_step
