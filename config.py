@@ -100,9 +100,10 @@ class Config:
     # and dimension): Eq. 3's KL weighs a difference of means by 1 / std^2, which grows ~54x as the policy
     # sharpens while the return term stays normalised. On one walker_stand run's frozen model and data
     # (`bench.py acfit`, 2 seeds) a fresh FOCUS learner reaches 441 with it, 296 with "detach", 458 flat;
-    # trained with it (50K, results/sweep.md) walker_stand 492.3 +- 29.9 (3 seeds) against 398.4 +- 41.0, but
-    # cartpole_balance 453 / 422 against 473 / 534 and reacher_easy 113 against 209 (20 episodes, seed 0):
-    # not a gain across tasks, so the tiny default stays "detach".
+    # trained with it (50K, 3 seeds each, results/sweep.md) walker_stand 492.3 +- 29.9 against 398.4 +- 41.0,
+    # but cartpole_balance 461.0 +- 35.4 against 498.5 +- 25.8 and reacher_easy 134.0 +- 19.4 against
+    # 214.1 +- 14.3 (20 episodes; every seed below every seed of "detach"): not a gain across tasks, so the
+    # tiny default stays "detach".
     div_std: str = field(default="detach", metadata={"help": "the std in L_div's KLs: grad (Eq. 3 literally) | detach (L_div moves the means only) | unit (std 1: KL = (m_n - m_k)^2 / 2, bounded)"})
     # Section 3.3 lets L_div and L_cst train pi_phi1 through u (the default, "both"). Measured on walker_stand
     # (50K, 3 seeds, results/sweep.md): their pull on pi_phi1's logits is 50-70x the return's and drives every
