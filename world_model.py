@@ -461,9 +461,9 @@ class WorldModel(nn.Module):
         """
         if not self.cfg.compile:
             return self.terms
-        if self.__dict__.get("_compiled_terms") is None:
-            self.__dict__["_compiled_terms"] = torch.compile(self.terms, dynamic=False)
-        return self.__dict__["_compiled_terms"]
+        if getattr(self, "_compiled_terms", None) is None:   # a plain attribute: not in the state_dict
+            self._compiled_terms = torch.compile(self.terms, dynamic=False)
+        return self._compiled_terms
 
     def terms(self, obs, action, reward, cont, is_first, noise):
         """Eq. 8's terms on a [B, T] batch (noise: the filter's Gumbel noise, RSSM.posterior_noise):
