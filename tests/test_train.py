@@ -154,9 +154,12 @@ def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
     d = tmp_path / "interrupted"
     # output goes to a file, not a pipe: a full pipe would block the child on a busy machine
     log = open(tmp_path / "stderr.txt", "w+")
+    # SIGINT at its default in the child: a suite started in the background (`nohup ... &`) inherits SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler, so the signal would be lost
     proc = subprocess.Popen([sys.executable, "train.py", *SMALL, "--logdir", str(d), "--steps", "100000",
                              "--prefill", "200", "--eval_every", "100000"],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True)
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 300
         while time.time() < deadline:     # wait until training has started: a logged update
