@@ -318,9 +318,10 @@ SWEEP_SETS = {
     "focus_prompt_zero_init": ["--prompt_input_init", "zero"],
     # Fig. 5a's "w/o planning" on the sweep's footing: the same FOCUS, trained and evaluated with the policy alone
     "focus_no_planning": ["--planner", "policy"],
-    # further candidates, not run yet: twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
+    # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "focus_tr64": ["--train_ratio", "64"],
+    # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
     # L_div's KLs at unit std (bounded; Eq. 3's grow as 1 / std^2 while the policy sharpens)

@@ -447,7 +447,7 @@ class WorldModel(nn.Module):
                 "wm_kl": categorical_kl(post["logprobs"], prior["logprobs"]).mean().item(),
                 "wm_recon": out["recon"].mean().item(), "wm_reward_nll": out["rew"].mean().item(),
                 "wm_cont_nll": out["con"].mean().item(),
-                "wm_reward_mae": (self.reward.mean(self.rssm.feat(post)) - batch["reward"]).abs().mean().item(),
+                "wm_reward_mae": (self.reward.mean(out["feat"]) - batch["reward"]).abs().mean().item(),
             }
         return out["loss"], post, metrics
 
@@ -499,7 +499,7 @@ class WorldModel(nn.Module):
         # END ASSIGNMENT world_model_loss
 
         return {"loss": loss, "pred": pred, "dyn": dyn, "rep": rep, "recon": recon, "rew": rew, "con": con,
-                "post": post, "prior": prior}
+                "post": post, "prior": prior, "feat": feat}
 
     def update(self, batch):
         """One Adam step on Eq. 8 (lr 1e-4, eps 1e-8, global-norm clip 1000, as DreamerV3)."""

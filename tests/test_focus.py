@@ -1527,7 +1527,7 @@ def test_two_updates_give_the_numbers_of_commit_580524c(case):
 def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
     """--div_std detach: L_div of step 0 sends no gradient into the policy's std at step 0 (Eq. 3's
     KLs see the std as a constant) but still into the means and, through u, the preference policy;
-    the value of L_div is unchanged. The default (grad) sends it into the std too. With "unit" the KLs
+    the value of L_div is unchanged. With grad (Eq. 3 as printed) it reaches the std too. With "unit" the KLs
     see std 1: L_div = -sum (m_n - m_k)^2 / 2 over the (selected, unselected) pairs, at most 2 per
     pair and dimension, whatever the policy's std."""
     cfg = small_cfg(div_std=div_std)
