@@ -129,6 +129,7 @@ class Config:
     # 398.4 +- 41.0), so the default stays "st".
     div_cst_indicator: str = field(default="st", metadata={"help": "Eq. 3-4's indicators I(u=1), I(u=0): st (u with its straight-through gradient) | constant (sg(u): an indicator function has no gradient)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
+    div_cst_retnorm: bool = field(default=False, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
     critic_lr: float = field(default=3e-4, metadata={"help": "critic Adam learning rate (paper preset: 3e-5)"})

@@ -114,10 +114,13 @@ def imagination_weights(cont, gamma):
     return torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
 
 
-def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_scale=1.0, baseline=None):  # Eq. 5
+def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_scale=1.0, baseline=None,
+               div_cst_retnorm=False):  # Eq. 5
     """Eq. 5, the actor:  L_div + L_cst - V^lambda - eta * H(a | s, sg(u)), as we weigh and normalise it:
 
-        L = mean_{t, n} w_t * ( -(V^lambda_t - b_t) / S  -  eta * H_t )  +  div_scale * L_div  +  cst_scale * L_cst
+        L = mean_{t, n} w_t * ( -(V^lambda_t - b_t) / S  -  eta * H_t )  +  (div_scale * L_div  +  cst_scale * L_cst) / S'
+
+    with S' = S if div_cst_retnorm else 1.
 
     ret [H, N]       V^lambda_t (lambda_return), with its graph: the return is back-propagated
                      through the learned dynamics into the actions (and, through u, into pi_phi1)
@@ -134,12 +137,20 @@ def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_sc
     uses V^lambda as it is. Eq. 5 sums over t; we average over t and N (DreamerV3), so the
     first-step L_div / L_cst enter once, each with its weight. The baseline is DreamerV3's and
     dreamerv3-torch's: the critic's value of the state itself, normalised the same way.
+
+    NOTE (not in the paper): with div_cst_retnorm, L_div and L_cst are divided by S as well. Eq. 5 adds
+    them to the raw V^lambda at weight 1; dividing V^lambda alone by S (S grows from 1 to 15-40 over a
+    50K run) raises their weight against the return S-fold. Dividing the whole bracket by S keeps
+    Eq. 5's 1 : 1 ratio between L_div, L_cst and V^lambda, whatever the task's reward scale.
     """
     # BEGIN ASSIGNMENT actor_loss
     adv = ret / scale
     if baseline is not None:
         adv = adv - baseline / scale
-    return (weight * (-adv - eta * entropy)).mean() + div_scale * div + cst_scale * cst
+    focus_terms = div_scale * div + cst_scale * cst
+    if div_cst_retnorm:
+        focus_terms = focus_terms / scale
+    return (weight * (-adv - eta * entropy)).mean() + focus_terms
     # END ASSIGNMENT actor_loss
 
 
@@ -580,7 +591,8 @@ class Focus(nn.Module):
         self.retnorm.update(ret)
         S = self.retnorm.scale()
         loss_actor = actor_loss(ret, S, entropy, weight, traj["div"], traj["cst"], cfg.eta, cfg.div_scale,
-                                cfg.cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None)
+                                cfg.cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None,
+                                div_cst_retnorm=cfg.div_cst_retnorm)
         self.actor_opt.zero_grad(set_to_none=True)
         loss_actor.backward()
         actor_params = [p for g in self.actor_opt.param_groups for p in g["params"]]

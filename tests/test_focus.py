@@ -127,16 +127,16 @@ def percentile_literal(values, q):
     return xs[lo] + (pos - lo) * (xs[hi] - xs[lo])
 
 
-def actor_loss_literal(ret, S, entropy, weight, div, cst, eta, div_scale, cst_scale, baseline=None):
+def actor_loss_literal(ret, S, entropy, weight, div, cst, eta, div_scale, cst_scale, baseline=None, retnorm=False):
     """Eq. 5's actor as we weigh it: mean over (t, n) of w_t * (-(R_t - b_t) / S - eta * H_t), plus the
-    weighted first-step L_div and L_cst. Lists [H][N] of floats."""
+    weighted first-step L_div and L_cst (divided by S too with retnorm). Lists [H][N] of floats."""
     H, N = len(ret), len(ret[0])
     total = 0.0
     for t in range(H):
         for n in range(N):
             b = 0.0 if baseline is None else baseline[t][n]
             total += weight[t][n] * (-(ret[t][n] - b) / S - eta * entropy[t][n])
-    return total / (H * N) + div_scale * div + cst_scale * cst
+    return total / (H * N) + (div_scale * div + cst_scale * cst) / (S if retnorm else 1.0)
 
 
 def critic_loss_literal(logits, target, slow_target, weight, bins, slow_scale):
@@ -512,18 +512,41 @@ def test_lambda_return_is_differentiable_in_reward_and_value():
 
 @pytest.mark.actor_loss
 @pytest.mark.parametrize("with_baseline", [False, True])
-def test_actor_loss_matches_the_literal_weighted_mean(with_baseline):
-    """actor_loss = mean_{t,n} w_t (-(R_t - b_t) / S - eta H_t) + div_scale L_div + cst_scale L_cst, literally."""
+@pytest.mark.parametrize("retnorm", [False, True])
+def test_actor_loss_matches_the_literal_weighted_mean(with_baseline, retnorm):
+    """actor_loss = mean_{t,n} w_t (-(R_t - b_t) / S - eta H_t) + (div_scale L_div + cst_scale L_cst) / S',
+    S' = S with div_cst_retnorm, else 1, literally."""
     g = torch.Generator().manual_seed(0)
     H, N = 4, 5
     ret, ent = torch.randn(H, N, generator=g) * 10, torch.randn(H, N, generator=g)
     weight, base = torch.rand(H, N, generator=g), torch.randn(H, N, generator=g) * 10
     div, cst = torch.tensor(-0.7), torch.tensor(0.3)
     got = actor_loss(ret, torch.tensor(3.5), ent, weight, div, cst, eta=0.2, div_scale=0.5, cst_scale=2.0,
-                     baseline=base if with_baseline else None)
+                     baseline=base if with_baseline else None, div_cst_retnorm=retnorm)
     want = actor_loss_literal(ret.tolist(), 3.5, ent.tolist(), weight.tolist(), -0.7, 0.3, 0.2, 0.5, 2.0,
-                              base.tolist() if with_baseline else None)
+                              base.tolist() if with_baseline else None, retnorm)
     assert got.shape == () and got.item() == pytest.approx(want, rel=1e-5)
+
+
+@pytest.mark.parametrize("retnorm", [False, True])
+def test_update_weighs_div_and_cst_against_the_return_as_the_flag_says(retnorm):
+    """Focus.update's actor loss, recomputed from what it imagined: with --div_cst_retnorm the first-step
+    L_div + L_cst enter divided by the return scale S the update used, else as they are."""
+    cfg = small_cfg(div_cst_retnorm=retnorm, eta=0.0)
+    wm, agent, post = make_models(cfg)
+    randomise_heads(wm, agent)
+    for _ in range(300):                                    # S far from 1, so that the two forms differ
+        agent.retnorm.update(torch.linspace(0.0, 400.0, 101))
+    seen = record_imagination(agent)
+    metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
+    traj = seen["traj"]
+    ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam).detach()
+    S = agent.retnorm.scale().item()
+    assert S > 2.0
+    terms = (traj["div"] + traj["cst"]).item()
+    assert terms != 0.0                                                  # the prompts left pairs to count
+    want = (imagination_weights(traj["cont"], cfg.gamma) * -ret / S).mean().item() + terms / (S if retnorm else 1.0)
+    assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
 
 
 @pytest.mark.actor_loss
