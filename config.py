@@ -129,6 +129,16 @@ class Config:
     # 398.4 +- 41.0), so the default stays "st".
     div_cst_indicator: str = field(default="st", metadata={"help": "Eq. 3-4's indicators I(u=1), I(u=0): st (u with its straight-through gradient) | constant (sg(u): an indicator function has no gradient)"})
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
+    # NOTE (not in the paper): Eq. 5 adds L_div and L_cst to the raw V^lambda at weight 1; the return term is
+    # divided by S (DreamerV3), which raises their weight against it S-fold (S grows from 1 to 10-65 over a
+    # 50K run). --div_cst_retnorm true divides them by S as well, keeping Eq. 5's ratio. On two runs' frozen
+    # models and data (`bench.py acfit`, one seed each) a fresh FOCUS learner with it reaches what the flat one
+    # does (walker_stand 454.5 / 479.6 with the policy / SMC, defaults 200.9 / 330.6; reacher_easy 572.4 / 660.4,
+    # defaults 382.8 / 539.4). Trained with it (50K, 3 seeds each, results/sweep.md): walker_stand
+    # 520.4 +- 122.6 against 398.4 +- 41.0, cartpole_balance 483.2 +- 77.1 against 498.5 +- 25.8, but
+    # reacher_easy 116.5 +- 56.7 against 214.1 +- 14.3 (20 episodes; every seed below every seed of the
+    # defaults, as with --div_std unit), and cheetah_run (not tuned on, one seed) 98.6 against 199.6: not a
+    # gain on every task, so it is an option and the tiny default stays False.
     div_cst_retnorm: bool = field(default=False, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda)"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
