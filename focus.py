@@ -139,7 +139,7 @@ def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_sc
     dreamerv3-torch's: the critic's value of the state itself, normalised the same way.
 
     NOTE (not in the paper): with div_cst_retnorm, L_div and L_cst are divided by S as well. Eq. 5 adds
-    them to the raw V^lambda at weight 1; dividing V^lambda alone by S (S grows from 1 to 15-40 over a
+    them to the raw V^lambda at weight 1; dividing V^lambda alone by S (S grows from 1 to 10-65 over a
     50K run) raises their weight against the return S-fold. Dividing the whole bracket by S keeps
     Eq. 5's 1 : 1 ratio between L_div, L_cst and V^lambda, whatever the task's reward scale. An
     option, off in both presets: it lifts walker_stand and lowers reacher_easy (config.py, at the flag).
