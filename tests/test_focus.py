@@ -544,7 +544,7 @@ def test_update_weighs_div_and_cst_against_the_return_as_the_flag_says(retnorm):
     S = agent.retnorm.scale().item()
     assert S > 2.0
     terms = (traj["div"] + traj["cst"]).item()
-    assert terms != 0.0                                                  # the prompts left pairs to count
+    assert abs(terms) > 1e-3                 # the prompts left pairs to count: the two forms differ by more than the tolerance
     want = (imagination_weights(traj["cont"], cfg.gamma) * -ret / S).mean().item() + terms / (S if retnorm else 1.0)
     assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
 
