@@ -528,11 +528,13 @@ def test_actor_loss_matches_the_literal_weighted_mean(with_baseline, retnorm):
     assert got.shape == () and got.item() == pytest.approx(want, rel=1e-5)
 
 
+@pytest.mark.parametrize("baseline", [False, True])
 @pytest.mark.parametrize("retnorm", [False, True])
-def test_update_weighs_div_and_cst_against_the_return_as_the_flag_says(retnorm):
-    """Focus.update's actor loss, recomputed from what it imagined: with --div_cst_retnorm the first-step
-    L_div + L_cst enter divided by the return scale S the update used, else as they are."""
-    cfg = small_cfg(div_cst_retnorm=retnorm, eta=0.0)
+def test_update_actor_loss_recomputed_from_what_it_imagined(baseline, retnorm):
+    """Focus.update's actor loss, recomputed from the trajectory it imagined (eta = 0):
+    mean_{t,n} w_t * -(V^lambda_t - [v(s_t)]) / S  +  (L_div + L_cst) / [S], the brackets with
+    --actor_baseline and --div_cst_retnorm respectively."""
+    cfg = small_cfg(actor_baseline=baseline, div_cst_retnorm=retnorm, eta=0.0)
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
     for _ in range(300):                                    # S far from 1, so that the two forms differ
@@ -541,12 +543,14 @@ def test_update_weighs_div_and_cst_against_the_return_as_the_flag_says(retnorm):
     metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
     traj = seen["traj"]
     ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam).detach()
-    S = agent.retnorm.scale().item()
+    S = agent.retnorm.scale().item()                                     # the S the update used
     assert S > 2.0
     terms = (traj["div"] + traj["cst"]).item()
     assert abs(terms) > 1e-3                 # the prompts left pairs to count: the two forms differ by more than the tolerance
-    want = (imagination_weights(traj["cont"], cfg.gamma) * -ret / S).mean().item() + terms / (S if retnorm else 1.0)
+    adv = ret / S - (traj["value"][:-1].detach() / S if baseline else 0.0)
+    want = (imagination_weights(traj["cont"], cfg.gamma) * -adv).mean().item() + terms / (S if retnorm else 1.0)
     assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
+    assert (traj["value"][1:-1] != 0).any()                              # the baseline is not zero here
 
 
 @pytest.mark.actor_loss
@@ -1397,24 +1401,6 @@ def test_imagination_weights_are_the_discounted_survival_probabilities():
                 want *= gamma * cont[j, n].item()
             assert w[t, n].item() == pytest.approx(want, rel=1e-5)
     assert not w.requires_grad                                            # constants in the losses
-
-
-@pytest.mark.parametrize("baseline", [False, True])
-def test_actor_loss_with_and_without_the_critic_baseline(baseline):
-    # with eta = 0 and no L_div / L_cst the actor loss is mean_t,n w_t * -(V^lambda_t - [v(s_t)]) / S:
-    # recompute it from the trajectory the update imagined
-    cfg = small_cfg(actor_baseline=baseline, eta=0.0, div_scale=0.0, cst_scale=0.0)
-    wm, agent, post = make_models(cfg)
-    randomise_heads(wm, agent)
-    seen = record_imagination(agent)
-    metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
-    traj = seen["traj"]
-    ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam).detach()
-    S = agent.retnorm.scale()                                            # the S the update used
-    adv = ret / S - (traj["value"][:-1].detach() / S if baseline else 0.0)
-    want = (imagination_weights(traj["cont"], cfg.gamma) * -adv).mean().item()
-    assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
-    assert (traj["value"][1:-1] != 0).any()                              # the baseline is not zero here
 
 
 @pytest.mark.rssm_step
