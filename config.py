@@ -95,6 +95,13 @@ class Config:
     # 0.91 / 0.86 / 0.43 with the letter; flat 0.19 / 0.65 / 0.16), and
     # FOCUS's return up on every seed: 352.7 +- 19.7 against 312.3 +- 47.4 (3 seeds; results/sweep.md).
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
+    # NOTE (not in the paper): the paper does not say how the action's clip to [-1, 1] is differentiated.
+    # "straight_through" passes the return's gradient through the clip as if the sample were not clipped;
+    # "clip" differentiates the clipped action the world model and the environment see (zero gradient for a
+    # sample beyond the edge). With straight-through, a sample beyond the edge whose return wants the action
+    # pushed further out sends d R / d std = (d R / d a) eps > 0 although the executed action cannot move:
+    # the std is pushed up, more samples leave the box, and the push grows (results/sweep.md, last section).
+    action_clip_grad: str = field(default="straight_through", metadata={"help": "imagination: the gradient of the action's clip to [-1, 1]: straight_through (as if unclipped) | clip (the clipped action's own: zero beyond the edge)"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
     # NOTE (not in the paper): "unit" measures L_div's KLs at std 1, KL = (m_n - m_k)^2 / 2 (at most 2 per pair
     # and dimension): Eq. 3's KL weighs a difference of means by 1 / std^2, which grows ~54x as the policy
@@ -209,6 +216,7 @@ CHOICES = {
     "div_cst_indicator": ("st", "constant"),
     "div_std": ("grad", "detach", "unit"),
     "candidate_action": ("keep", "resample"),
+    "action_clip_grad": ("straight_through", "clip"),
 }
 
 

@@ -357,13 +357,19 @@ class InteractionPolicy(nn.Module):
         # END ASSIGNMENT preference_policy
 
 
-def sample_action(mean, std, generator=None):
+def sample_action(mean, std, generator=None, clip_grad="straight_through"):
     """Reparameterised Normal sample (rsample), clipped to [-1, 1] as the environment does.
 
-    NOTE (not in the paper): the clip is straight-through, so that a sample just outside the box
-    still passes the gradient of the return to the mean and std.
+        a = clip(mean + std * eps, -1, 1),   eps ~ N(0, 1)
+
+    clip_grad says how the clip is differentiated (NOTE (not in the paper), at --action_clip_grad in
+    config.py): "straight_through" passes the gradient as if the sample were not clipped; "clip" is the
+    clipped action's own gradient, d a / d (mean, std) = 0 for a sample beyond the edge, where moving
+    the mean or the std does not move the action that is executed.
     """
     a = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)
+    if clip_grad == "clip":
+        return a.clamp(-1.0, 1.0)
     return a + (a.clamp(-1.0, 1.0) - a).detach()
 
 
@@ -458,7 +464,7 @@ class Focus(nn.Module):
             u, u_units, probs = self.prompt(s_t, generator, n=N_c)      # line 10: u [N_c, N, D]
             # line 11: [N_c, N, D]; s_t [N, F] is shared by the N_c prompts (broadcast inside the policy)
             mean, std = (x.expand(N_c, *x.shape[-2:]) for x in self.policy(s_t, u))
-            action = sample_action(mean, std, generator)                # [N_c, N, D]
+            action = sample_action(mean, std, generator, self.cfg.action_clip_grad)   # [N_c, N, D]
             if t == 0:                                                  # line 13: first step only
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
                 if u is not None and self.cfg.div_cst_prompt_grad != "both":
@@ -489,7 +495,7 @@ class Focus(nn.Module):
                     # prompt's policy and its own next state. Alone it did not lower the std on
                     # walker_stand (L_div holds it up, below); with --div_std detach it does
                     # (results/sweep.md).
-                    action = sample_action(take(mean, best), take(std, best), generator)    # [N, D]
+                    action = sample_action(take(mean, best), take(std, best), generator, self.cfg.action_clip_grad)
                     state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
                 else:
                     # ... and the kept candidate's step is taken again with gradient, on its own drawn
