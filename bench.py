@@ -328,6 +328,9 @@ SWEEP_SETS = {
     "focus_div_std_unit": ["--div_std", "unit"],
     # L_div, L_cst divided by the return scale S as the return is (Eq. 5's 1 : 1 weighting against V^lambda)
     "focus_div_cst_retnorm": ["--div_cst_retnorm", "true"],
+    # the action's clip differentiated as the clipped action (zero gradient beyond the edge), not straight-through
+    "focus_clip": ["--action_clip_grad", "clip"],
+    "flat_clip": ["--preference", "off", "--action_clip_grad", "clip"],
 }
 
 
