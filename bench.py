@@ -463,7 +463,9 @@ def bench_probe(args):
     and (3), with prompts, on the preference policy's logits at step 0 (< 0: that unit gets selected more),
     and (4) pi_phi1's selection probability at each step and pi_phi2's std at step 0 and a later step
     when every unit is selected and when none is: whether a wide policy is a matter of the prompt or of
-    the state."""
+    the state, and (5) the share of step 0's samples beyond the action box, the return's pull on std_0 with
+    the clip differentiated straight-through and as the clipped action (--action_clip_grad), and the
+    imagined return with the std forced to 0.1, 0.3 and 1: whether that pull is the return's own answer."""
     from focus import actor_loss, frozen, imagination_weights, lambda_return
     out = {}
     for run in args.runs:
@@ -529,6 +531,35 @@ def bench_probe(args):
             out[run].update({"p_select_by_step": [round(x, 3) for x in p_select],
                              "std_select_all": [round(x, 3) for x in fixed["all"]],
                              "std_select_none": [round(x, 3) for x in fixed["none"]]})
+        # (5) the action's clip: the share of step 0's samples beyond [-1, 1], the return's pull on std_0 with
+        # the clip differentiated both ways (--action_clip_grad), and what the return itself says: its mean
+        # over the rollout with pi_phi2's std forced to a few values (the same draws each time)
+        normal = torch.distributions.Normal(traj["first"]["mean"].detach(), std0.detach())
+        beyond = (normal.cdf(torch.tensor(-1.0)) + 1 - normal.cdf(torch.tensor(1.0))).mean().item()
+        # (one rollout's pull is noisy; the mean over 4 rollouts, the same draws for both modes)
+        clip_pull = {}
+        for mode in ("straight_through", "clip"):
+            agent.cfg, pulls = dataclasses.replace(cfg, action_clip_grad=mode), []
+            for k in range(4):
+                with frozen(wm, agent.critic):
+                    t = agent.imagine(wm, start, torch.Generator().manual_seed(args.seed + k))
+                    r = lambda_return(t["reward"], t["value"], t["cont"], cfg.gamma, cfg.lam)
+                loss = actor_loss(r, S, r * 0, imagination_weights(t["cont"], cfg.gamma), zero, zero, 0.0)
+                pulls.append(pull(loss, t["first"]["std"], reached_only=False)[0])
+            clip_pull[mode] = sum(pulls) / len(pulls)
+        agent.cfg = cfg
+        forced = {}
+        for s in (0.1, 0.3, 1.0):
+            agent.policy = lambda feat, u, s=s: (policy(feat, u)[0], torch.full_like(policy(feat, u)[1], s))
+            with torch.no_grad():
+                t = agent.imagine(wm, start, torch.Generator().manual_seed(args.seed))
+                forced[s] = lambda_return(t["reward"], t["value"], t["cont"], cfg.gamma, cfg.lam).mean().item()
+        agent.policy = policy
+        print(f"    share of step 0's samples beyond [-1, 1]: {beyond:.2f}; the return's mean d loss / d std_0 with the "
+              f"clip straight-through {clip_pull['straight_through']:+.2e}, as the clipped action {clip_pull['clip']:+.2e}")
+        print("    imagined return with pi_phi2's std forced to " + ", ".join(f"{s}: {v:.3f}" for s, v in forced.items()))
+        out[run].update({"beyond_box_step0": round(beyond, 4), "grad_std0_return_straight_through": clip_pull["straight_through"],
+                         "grad_std0_return_clip": clip_pull["clip"], "imag_return_forced_std": forced})
     print(json.dumps(out))
 
 

@@ -342,3 +342,7 @@ def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, c
     assert both["p_select_by_step"] == none["p_select_by_step"] and len(both["p_select_by_step"]) == cfg["horizon"]
     assert len(both["std_select_all"]) == len(both["std_select_none"]) == 2
     assert "P(select) of pi_phi1 per imagination step" in text
+    # (5) the action's clip: both readings of the return's pull on std_0 differ once samples leave the box
+    assert 0.0 < both["beyond_box_step0"] < 1.0
+    assert both["grad_std0_return_straight_through"] != both["grad_std0_return_clip"]
+    assert set(both["imag_return_forced_std"]) == {"0.1", "0.3", "1.0"}
