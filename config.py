@@ -100,7 +100,8 @@ class Config:
     # "clip" differentiates the clipped action the world model and the environment see (zero gradient for a
     # sample beyond the edge). With straight-through, a sample beyond the edge whose return wants the action
     # pushed further out sends d R / d std = (d R / d a) eps > 0 although the executed action cannot move:
-    # the std is pushed up, more samples leave the box, and the push grows (results/sweep.md, last section).
+    # the std is pushed up, more samples leave the box, and the push grows (on 12K-frame reacher_easy runs FOCUS's
+    # std climbs back to 0.8-1.0; `bench.py probe`, results/sweep.md, "The action's clip and FOCUS's wide std").
     action_clip_grad: str = field(default="straight_through", metadata={"help": "imagination: the gradient of the action's clip to [-1, 1]: straight_through (as if unclipped) | clip (the clipped action's own: zero beyond the edge)"})
     shared_noise: bool = field(default=False, metadata={"help": "imagination: the N_c candidates of a step share the latent's sampling noise (common random numbers)"})
     # NOTE (not in the paper): "unit" measures L_div's KLs at std 1, KL = (m_n - m_k)^2 / 2 (at most 2 per pair
