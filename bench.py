@@ -482,13 +482,17 @@ def bench_probe(args):
                 stds.append(std.detach().mean().item())
             last["feat"] = feat
             return mean, std
+        S = agent.retnorm.scale()
+        returns = lambda t: lambda_return(t["reward"], t["value"], t["cont"], cfg.gamma, cfg.lam)     # [H, N]
+        # the actor loss's return term alone (no entropy, no L_div / L_cst)
+        return_term = lambda t, ret: actor_loss(ret, S, ret * 0, imagination_weights(t["cont"], cfg.gamma),
+                                                t["div"] * 0, t["div"] * 0, 0.0)
         agent.policy = recording_policy
         with frozen(wm, agent.critic):
             traj = agent.imagine(wm, start, g)
-            ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam)
+            ret = returns(traj)
         agent.policy = policy
-        weight, S, zero = imagination_weights(traj["cont"], cfg.gamma), agent.retnorm.scale(), traj["div"] * 0
-        terms = {"return": actor_loss(ret, S, ret * 0, weight, zero, zero, 0.0),
+        terms = {"return": return_term(traj, ret),
                  "L_div": cfg.div_scale * traj["div"], "L_cst": cfg.cst_scale * traj["cst"]}
         std0 = traj["first"]["std"]
         def pull(loss, x, reached_only):
@@ -543,17 +547,18 @@ def bench_probe(args):
             for k in range(4):
                 with frozen(wm, agent.critic):
                     t = agent.imagine(wm, start, torch.Generator().manual_seed(args.seed + k))
-                    r = lambda_return(t["reward"], t["value"], t["cont"], cfg.gamma, cfg.lam)
-                loss = actor_loss(r, S, r * 0, imagination_weights(t["cont"], cfg.gamma), zero, zero, 0.0)
-                pulls.append(pull(loss, t["first"]["std"], reached_only=False)[0])
+                    r = returns(t)
+                pulls.append(pull(return_term(t, r), t["first"]["std"], reached_only=False)[0])
             clip_pull[mode] = sum(pulls) / len(pulls)
         agent.cfg = cfg
         forced = {}
         for s in (0.1, 0.3, 1.0):
-            agent.policy = lambda feat, u, s=s: (policy(feat, u)[0], torch.full_like(policy(feat, u)[1], s))
+            def forced_policy(feat, u, s=s):                 # pi_phi2's mean, the std set to s (one pass)
+                mean, _ = policy(feat, u)
+                return mean, torch.full_like(mean, s)
+            agent.policy = forced_policy
             with torch.no_grad():
-                t = agent.imagine(wm, start, torch.Generator().manual_seed(args.seed))
-                forced[s] = lambda_return(t["reward"], t["value"], t["cont"], cfg.gamma, cfg.lam).mean().item()
+                forced[s] = returns(agent.imagine(wm, start, torch.Generator().manual_seed(args.seed))).mean().item()
         agent.policy = policy
         print(f"    share of step 0's samples beyond [-1, 1]: {beyond:.2f}; the return's mean d loss / d std_0 with the "
               f"clip straight-through {clip_pull['straight_through']:+.2e}, as the clipped action {clip_pull['clip']:+.2e}")
