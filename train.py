@@ -26,6 +26,7 @@ import difflib
 import json
 import math
 import pickle
+import signal
 import statistics
 import sys
 import time
@@ -539,5 +540,16 @@ def main(argv=None):
     return train(cfg, resume=bool(args.resume))
 
 
+def stop_like_ctrl_c():
+    """SIGINT and SIGTERM (a plain `kill`) both stop training the way Ctrl-C does: a checkpoint of the last
+    finished episode, then exit code 130. Set explicitly because a run started in the background
+    (`nohup python train.py ... &`) inherits SIGINT ignored, and Python then installs no Ctrl-C handler."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 if __name__ == "__main__":
+    stop_like_ctrl_c()   # here, not in main(): tests call main() inside pytest's own process
     main()

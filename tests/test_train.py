@@ -150,23 +150,25 @@ def test_checkpoint_with_a_pickled_callable_is_refused(finished_run, tmp_path, c
     assert len(metrics(d)) == len(metrics(finished_run))              # nothing ran, nothing was written
 
 
-def test_sigint_leaves_a_loadable_checkpoint(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sigint_leaves_a_loadable_checkpoint(tmp_path, signum):
+    # Ctrl-C and a plain `kill` (SIGTERM) both stop a run with a checkpoint (train.stop_like_ctrl_c)
     d = tmp_path / "interrupted"
     # output goes to a file, not a pipe: a full pipe would block the child on a busy machine
     log = open(tmp_path / "stderr.txt", "w+")
-    # SIGINT at its default in the child: a suite started in the background (`nohup ... &`) inherits SIGINT
-    # ignored, and Python then installs no KeyboardInterrupt handler, so the signal would be lost
+    # SIGINT ignored in the child, as in a run started in the background (`nohup python train.py ... &`):
+    # train.py must still stop on it
     proc = subprocess.Popen([sys.executable, "train.py", *SMALL, "--logdir", str(d), "--steps", "100000",
                              "--prefill", "200", "--eval_every", "100000"],
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         deadline = time.time() + 300
         while time.time() < deadline:     # wait until training has started: a logged update
             if (d / "metrics.jsonl").is_file() and "wm_loss" in (d / "metrics.jsonl").read_text():
                 break
             time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signum)
         proc.wait(timeout=300)
     finally:
         proc.kill()
