@@ -151,7 +151,7 @@ def test_checkpoint_with_a_pickled_callable_is_refused(finished_run, tmp_path, c
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_sigint_leaves_a_loadable_checkpoint(tmp_path, signum):
+def test_sigint_or_sigterm_leaves_a_loadable_checkpoint(tmp_path, signum):
     # Ctrl-C and a plain `kill` (SIGTERM) both stop a run with a checkpoint (train.stop_like_ctrl_c)
     d = tmp_path / "interrupted"
     # output goes to a file, not a pipe: a full pipe would block the child on a busy machine
