@@ -447,8 +447,6 @@ def train(cfg, resume=False):
                     history.append(latest)
                     counters["updates"] += 1
                     counters["updates_due"] -= 1
-            if counters["env_steps"] >= counters["next_log"]:
-                log()
 
             # ---- line 35: the finished episode goes into the replay buffer; line 19: the next one ----
             if done:
@@ -457,7 +455,11 @@ def train(cfg, resume=False):
                 obs = env.reset()
                 rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
                 acting.reset()
-                evaluate_and_checkpoint_if_due()
+                evaluate_and_checkpoint_if_due()   # an evaluation writes the log line itself
+            # after the episode's bookkeeping, so that an episode ending on this frame is in this line,
+            # not in a second line at the same frame count
+            if counters["env_steps"] >= counters["next_log"]:
+                log()
         # ==================================== the plumbing =====================================
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()

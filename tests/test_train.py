@@ -66,6 +66,11 @@ def test_run_writes_every_output(finished_run):
     acted = [r for r in rows if "calib_value" in r]
     assert acted and all(math.isfinite(r["calib_value"]) and r["calib_return"] >= 0 for r in acted)
     assert any("eval_return_mean" in r and "eval_return_std" in r for r in rows)
+    # an episode that ends on a logging frame is in that frame's line, not in a second line at the
+    # same frame count (which drew a vertical step in the plots)
+    for key in ("episode_return", "calib_value"):
+        frames = [r["env_steps"] for r in rows if key in r]
+        assert len(frames) == len(set(frames)), (key, frames)
     assert (d / "checkpoint.pt").is_file() and not (d / "checkpoint.pt.tmp").exists()
     for name in ("learning_curve", "losses", "value_calibration", "policy", "preferences_top8",
                  "preferences_all", "preferences_time"):
