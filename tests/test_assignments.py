@@ -85,9 +85,15 @@ def ladder(tmp_path_factory):
         if k < len(NAMES):
             report = make_copy(NAMES[k:], where_)
             assert f"cd {where_} && python -m pytest -m {NAMES[k]}" in report   # the script says how to check
-        expr = " or ".join(NAMES[max(k - 1, 0):k + 1])
+        names = NAMES[max(k - 1, 0):k + 1]
+        # only the files that hold those tests: collecting the others (and importing what they import,
+        # bench.py, dm_control) would take a fifth of each run and select nothing. A student runs
+        # `pytest -m NAME` over every file; test_blanked_copy_still_imports_and_collects_every_test
+        # checks that every file still collects in a blanked copy.
+        files = sorted({rel for name in names for rel, _ in checks_of(name)})
         xml = root / f"rung{k}.xml"
-        python(["-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", expr, f"--junitxml={xml}"], where_)
+        python(["-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", " or ".join(names), f"--junitxml={xml}", *files],
+               where_)
         return outcomes(xml)
     with ThreadPoolExecutor(max_workers=2) as pool:
         return dict(enumerate(pool.map(rung, range(len(NAMES) + 1))))
