@@ -324,6 +324,7 @@ SWEEP_SETS = {
     # further candidates, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
+    "focus_critic1e3": ["--critic_lr", "1e-3"],
     # L_div's KLs at unit std (bounded; Eq. 3's grow as 1 / std^2 while the policy sharpens)
     "focus_div_std_unit": ["--div_std", "unit"],
     # L_div, L_cst divided by the return scale S as the return is (Eq. 5's 1 : 1 weighting against V^lambda)

@@ -405,6 +405,8 @@ def train(cfg, resume=False):
         """Between episodes: evaluation every eval_every frames, a checkpoint every checkpoint_every_s."""
         nonlocal safe, last_ckpt
         if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
+            if counters["env_steps"] >= counters["next_log"]:
+                log()   # the training line first, so that its fps and updates_per_s leave out the evaluation
             result = run_eval(cfg, wm, agent, generators["model"])
             while counters["next_eval"] <= counters["env_steps"]:
                 counters["next_eval"] += cfg.eval_every
@@ -455,9 +457,9 @@ def train(cfg, resume=False):
                 obs = env.reset()
                 rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
                 acting.reset()
-                evaluate_and_checkpoint_if_due()   # an evaluation writes the log line itself
-            # after the episode's bookkeeping, so that an episode ending on this frame is in this line,
-            # not in a second line at the same frame count
+                evaluate_and_checkpoint_if_due()
+            # after the episode's bookkeeping, so that an episode ending on this frame is in this frame's
+            # line, not in a second line at the same frame count
             if counters["env_steps"] >= counters["next_log"]:
                 log()
         # ==================================== the plumbing =====================================
