@@ -321,8 +321,10 @@ SWEEP_SETS = {
     # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "focus_tr64": ["--train_ratio", "64"],
-    # further candidates, not run yet
+    # a further candidate, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
+    # the critic's learning rate at 1e-3 (3e-4 at the defaults): at train_ratio 32 its value at the real states
+    # lags the return obtained from them; only the critic is sped up, at no cost in updates
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
     "focus_critic1e3": ["--critic_lr", "1e-3"],
     # L_div's KLs at unit std (bounded; Eq. 3's grow as 1 / std^2 while the policy sharpens)
