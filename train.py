@@ -391,6 +391,11 @@ def train(cfg, resume=False):
         counters["next_log"] = counters["env_steps"] + cfg.log_every
         last_log = (now, counters["env_steps"])
 
+    def log_if_due():
+        """The periodic line, every log_every frames."""
+        if counters["env_steps"] >= counters["next_log"]:
+            log()
+
     def episode_finished(rec):
         """Bookkeeping of a finished episode: counters, its return and value calibration, the bar."""
         counters["episodes"] += 1
@@ -405,8 +410,7 @@ def train(cfg, resume=False):
         """Between episodes: evaluation every eval_every frames, a checkpoint every checkpoint_every_s."""
         nonlocal safe, last_ckpt
         if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
-            if counters["env_steps"] >= counters["next_log"]:
-                log()   # the training line first, so that its fps and updates_per_s leave out the evaluation
+            log_if_due()   # the training line first, so that its fps and updates_per_s leave out the evaluation
             result = run_eval(cfg, wm, agent, generators["model"])
             while counters["next_eval"] <= counters["env_steps"]:
                 counters["next_eval"] += cfg.eval_every
@@ -460,8 +464,7 @@ def train(cfg, resume=False):
                 evaluate_and_checkpoint_if_due()
             # after the episode's bookkeeping, so that an episode ending on this frame is in this frame's
             # line, not in a second line at the same frame count
-            if counters["env_steps"] >= counters["next_log"]:
-                log()
+            log_if_due()
         # ==================================== the plumbing =====================================
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
