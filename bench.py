@@ -318,13 +318,13 @@ SWEEP_SETS = {
     "focus_prompt_zero_init": ["--prompt_input_init", "zero"],
     # Fig. 5a's "w/o planning" on the sweep's footing: the same FOCUS, trained and evaluated with the policy alone
     "focus_no_planning": ["--planner", "policy"],
-    # twice the updates per frame (the critic lags the returns it is trained towards; the speed work made room)
+    # twice the updates per frame (at 32 the critic's value, and the imagined return it is trained on, stay below
+    # the returns obtained; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "focus_tr64": ["--train_ratio", "64"],
     # a further candidate, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
-    # the critic's learning rate at 1e-3 (3e-4 at the defaults): at train_ratio 32 its value at the real states
-    # lags the return obtained from them; only the critic is sped up, at no cost in updates
+    # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates
     "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
     "focus_critic1e3": ["--critic_lr", "1e-3"],
     # L_div's KLs at unit std (bounded; Eq. 3's grow as 1 / std^2 while the policy sharpens)
