@@ -108,11 +108,32 @@ FIXED = dict(deter=128, hidden=128, stoch_groups=8, stoch_classes=8, mlp_layers=
              batch_length=32, imag_starts=0, n_c=4, horizon=15, obs="state")
 
 
+def gflop_per_update(cfg, device="cpu"):
+    """GFLOP of matrix multiplies (forward and backward) in one world-model and one actor-critic update.
+
+    Counted by torch.utils.flop_counter on an eager copy at cfg's size: the work an update has to do,
+    whatever the machine and its threads. Time per update divided by this count is the rate the update
+    runs at; when that rate stays the same, an update is only faster if it does less of this work.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+    cfg = dataclasses.replace(cfg, compile=False)   # the same work; no compile time spent on a count
+    torch.manual_seed(0)
+    wm, agent = build(cfg, (67,), 21, device)
+    batch = fake_replay((67,), 21).sample(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
+    batch = {k: v.to(device) for k, v in batch.items()}
+    with FlopCounterMode(display=False) as wm_count:
+        post, _ = wm.update(batch)
+    with FlopCounterMode(display=False) as ac_count:
+        agent.update(wm, post, torch.Generator(device=device).manual_seed(0))
+    return wm_count.get_total_flops() / 1e9, ac_count.get_total_flops() / 1e9
+
+
 def bench_fixed(args, out):
-    """ms per world-model and actor-critic update, FOCUS and flat, and ms per SMC acting step."""
+    """ms per world-model and actor-critic update, FOCUS and flat, their GFLOP, and ms per SMC acting step."""
     print(f"fixed size: deter 128, hidden 128, 8x8 latents, B x T 16 x 32, all 512 starts, H 15, "
           f"humanoid 67 obs / 21 action dims; device {args.device}, torch threads {torch.get_num_threads()}")
-    print(f"{'variant':>8} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'ms act (smc)':>13}")
+    print(f"{'variant':>8} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'ms act (smc)':>13} {'GFLOP wm':>9} {'GFLOP ac':>9} "
+          f"{'GFLOP/s ac':>11}")
     for variant, changes in (("focus", {}), ("flat", {"preference": "off", "n_c": 1})):
         cfg = Config(**{**FIXED, **changes, "device": args.device, "compile": args.compile})
         torch.manual_seed(0)
@@ -130,9 +151,12 @@ def bench_fixed(args, out):
         acting = Acting(wm, make_planner(cfg, wm, agent), 21, torch.device(args.device))
         obs, gen = torch.randn(67), torch.Generator(device=args.device).manual_seed(0)
         act_ms = median_ms(lambda: acting(obs, gen), 50)
-        print(f"{variant:>8} {cfg.n_c:>4} {wm_ms:8.1f} {ac_ms:8.1f} {act_ms:13.2f}")
+        wm_gflop, ac_gflop = gflop_per_update(cfg, args.device)
+        print(f"{variant:>8} {cfg.n_c:>4} {wm_ms:8.1f} {ac_ms:8.1f} {act_ms:13.2f} {wm_gflop:9.2f} {ac_gflop:9.2f} "
+              f"{1000 * ac_gflop / ac_ms:11.1f}")
         out.update({f"fixed_{variant}_ms_wm_update": round(wm_ms, 2), f"fixed_{variant}_ms_ac_update": round(ac_ms, 2),
-                    f"fixed_{variant}_ms_smc_act": round(act_ms, 3)})
+                    f"fixed_{variant}_ms_smc_act": round(act_ms, 3), f"fixed_{variant}_gflop_wm_update": round(wm_gflop, 2),
+                    f"fixed_{variant}_gflop_ac_update": round(ac_gflop, 2)})
 
 
 def bench_throughput(args):

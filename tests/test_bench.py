@@ -1,5 +1,6 @@
 """bench.py learn and sweep --collect_only: the results tables are computed from finished runs only;
-bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible."""
+bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible;
+bench.py throughput: its FLOP count of an update."""
 
 import json
 import math
@@ -97,3 +98,15 @@ def test_wmfit_refuses_a_bad_set(tmp_path):
     import pytest
     with pytest.raises(SystemExit, match="NAME=NUMBER"):
         bench.main(["wmfit", str(tmp_path), "--set", "no_such_flag=1"])
+
+
+def test_update_flop_count_sees_every_candidate():
+    """bench.py throughput's GFLOP columns: the world model's count does not depend on the actor,
+    and the actor-critic's grows with N_c (line 12's candidates are counted, under no_grad too)."""
+    from config import Config
+    small = dict(bench.FIXED, deter=16, hidden=16, stoch_groups=2, stoch_classes=3, batch_size=2,
+                 batch_length=8, horizon=3)
+    counts = {n_c: bench.gflop_per_update(Config(**{**small, "n_c": n_c, "preference": "on" if n_c > 1 else "off"}))
+              for n_c in (1, 2, 4)}
+    assert counts[1][0] == counts[2][0] == counts[4][0] > 0
+    assert 0 < counts[1][1] < counts[2][1] < counts[4][1]
