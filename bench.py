@@ -1,7 +1,7 @@
 """Benchmarks that print their figures. Never run by the test suite.
 
     python bench.py planning      # latency per planning call: smc, cem, mppi, policy; horizons 1..16 (Fig. 12)
-    python bench.py throughput    # ms per world-model / actor-critic update (tiny and paper sizes), env frames/s
+    python bench.py throughput    # ms (and GFLOP) per world-model / actor-critic update, tiny and paper sizes; env frames/s
     python bench.py learn --tasks cartpole_balance --variants focus dreamer --seeds 0 1 2 --steps 50000
                                   # runs train.py for every (task, variant, seed), then tabulates and plots
     python bench.py random --tasks cartpole_balance humanoid_stand
