@@ -112,8 +112,8 @@ def gflop_per_update(cfg, device="cpu"):
     """GFLOP of matrix multiplies (forward and backward) in one world-model and one actor-critic update.
 
     Counted by torch.utils.flop_counter on an eager copy at cfg's size: the work an update has to do,
-    whatever the machine and its threads. Time per update divided by this count is the rate the update
-    runs at; when that rate stays the same, an update is only faster if it does less of this work.
+    whatever the machine and its threads. This count divided by the time per update is the rate the
+    update runs at; when that rate stays the same, an update is only faster if it does less of this work.
     """
     from torch.utils.flop_counter import FlopCounterMode
     cfg = dataclasses.replace(cfg, compile=False)   # the same work; no compile time spent on a count
