@@ -388,7 +388,9 @@ def train(cfg, resume=False):
         metrics_file.write(json.dumps(row) + "\n")
         metrics_file.flush()
         history.clear(), episode_returns.clear(), calibration.clear()
-        counters["next_log"] = counters["env_steps"] + cfg.log_every
+        # the next periodic line at the next multiple of log_every (not log_every after this line, which
+        # would drift the grid by every evaluation line and by the first line's frame 2)
+        counters["next_log"] = (counters["env_steps"] // cfg.log_every + 1) * cfg.log_every
         last_log = (now, counters["env_steps"])
 
     def log_if_due():

@@ -71,6 +71,10 @@ def test_run_writes_every_output(finished_run):
     for key in ("episode_return", "calib_value"):
         frames = [r["env_steps"] for r in rows if key in r]
         assert len(frames) == len(set(frames)), (key, frames)
+    # the periodic lines sit on a grid of log_every frames (after the first, at the first step), whatever
+    # evaluation lines come between them
+    periodic = [r["env_steps"] for r in rows if "eval_return_mean" not in r][1:]
+    assert periodic and all(f % cfg.log_every == 0 for f in periodic), periodic
     assert (d / "checkpoint.pt").is_file() and not (d / "checkpoint.pt.tmp").exists()
     for name in ("learning_curve", "losses", "value_calibration", "policy", "preferences_top8",
                  "preferences_all", "preferences_time"):
