@@ -346,6 +346,8 @@ SWEEP_SETS = {
     # the returns obtained; the speed work made room)
     "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
     "focus_tr64": ["--train_ratio", "64"],
+    # Fig. 5a's "w/o planning" at twice the updates: is planning still worth its cost at train_ratio 64?
+    "focus_tr64_no_planning": ["--planner", "policy", "--train_ratio", "64"],
     # a further candidate, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates

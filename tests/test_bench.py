@@ -110,3 +110,18 @@ def test_update_flop_count_sees_every_candidate():
               for n_c in (1, 2, 4)}
     assert counts[1][0] == counts[2][0] == counts[4][0] > 0
     assert 0 < counts[1][1] < counts[2][1] < counts[4][1]
+
+
+def test_every_sweep_set_is_a_valid_command_line():
+    """A typo in a flag set would only show as a crash minutes into a sweep: each set must parse, and
+    each of its flags must reach the config (a set that names a flag twice or a value that does not
+    stick would silently measure something else)."""
+    import config
+    for name, flags in bench.SWEEP_SETS.items():
+        cfg, _ = config.parse_args(["--task", "walker_stand", *flags])
+        named = flags[0::2]
+        assert len(set(named)) == len(named), name
+        for flag, value in zip(flags[0::2], flags[1::2]):
+            field = flag.removeprefix("--")
+            parsed, _ = config.parse_args(["--task", "walker_stand", flag, value])
+            assert getattr(cfg, field) == getattr(parsed, field), (name, flag)
