@@ -348,6 +348,8 @@ SWEEP_SETS = {
     "focus_tr64": ["--train_ratio", "64"],
     # Fig. 5a's "w/o planning" at twice the updates: is planning still worth its cost at train_ratio 64?
     "focus_tr64_no_planning": ["--planner", "policy", "--train_ratio", "64"],
+    # at 64 as well, L_div and L_cst divided by the return scale (walker_stand seed 2 at 64 widened its std as S grew)
+    "focus_tr64_retnorm": ["--train_ratio", "64", "--div_cst_retnorm", "true"],
     # a further candidate, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates
