@@ -7,6 +7,7 @@ import math
 import statistics
 
 import bench
+import config
 
 
 def fake_run(root, name, evals, wall=600.0):
@@ -116,7 +117,6 @@ def test_every_sweep_set_is_a_valid_command_line():
     """A typo in a flag set would only show as a crash minutes into a sweep: each set must parse, and
     each of its flags must reach the config (a set that names a flag twice or a value that does not
     stick would silently measure something else)."""
-    import config
     for name, flags in bench.SWEEP_SETS.items():
         cfg, _ = config.parse_args(["--task", "walker_stand", *flags])
         named = flags[0::2]
