@@ -4,6 +4,8 @@
     python bench.py throughput    # ms (and GFLOP) per world-model / actor-critic update, tiny and paper sizes; env frames/s
     python bench.py learn --tasks cartpole_balance --variants focus dreamer --seeds 0 1 2 --steps 50000
                                   # runs train.py for every (task, variant, seed), then tabulates and plots
+    python bench.py targets       # the results' headline table from the committed run logs: returns,
+                                  # FOCUS / flat ratios with their standard errors
     python bench.py random --tasks cartpole_balance humanoid_stand
                                   # return of uniform random actions on the evaluation seed (a baseline)
     python bench.py probe runs/a runs/b
@@ -22,6 +24,7 @@ The models are untrained (except in probe, wmfit and acfit): the cost of a plann
 import argparse
 import dataclasses
 import json
+import math
 import shlex
 import statistics
 import sys
@@ -363,6 +366,95 @@ SWEEP_SETS = {
     "focus_clip": ["--action_clip_grad", "clip"],
     "flat_clip": ["--preference", "off", "--action_clip_grad", "clip"],
 }
+
+
+# ----------------------------------------------------------------------------------------------
+# targets: the results' headline table, recomputed from the committed run logs
+# ----------------------------------------------------------------------------------------------
+
+TARGET_TASKS = ("walker_stand", "cartpole_balance", "reacher_easy")
+PUBLISHED_50K = {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548}   # DreamerV3, read off its curves
+# (label, sweep set) rows; the current defaults' runs carry the name of the set that introduced them
+TARGET_ROWS = [
+    ("flat, defaults (train_ratio 32)", "flat_wm1e3"),
+    ("flat, --train_ratio 64", "flat_tr64"),
+    ("flat, --critic_lr 1e-3", "flat_critic1e3"),
+    ("FOCUS, defaults", "focus_wm1e3"),
+    ("FOCUS trained without planning", "focus_no_planning"),
+    ("FOCUS, --train_ratio 64", "focus_tr64"),
+    ("FOCUS, --div_cst_retnorm true", "focus_div_cst_retnorm"),
+    ("FOCUS, --div_std unit", "focus_div_std_unit"),
+    ("FOCUS, --train_ratio 64 --div_cst_retnorm true", "focus_tr64_retnorm"),
+]
+# (label, numerator set, denominator set): the ratio targets (>= 0.95 FOCUS / flat; planning / none >= 1)
+TARGET_RATIOS = [
+    ("FOCUS / flat, defaults", "focus_wm1e3", "flat_wm1e3"),
+    ("FOCUS / flat, both at 64", "focus_tr64", "flat_tr64"),
+    ("FOCUS at 64 with --div_cst_retnorm / flat at 64", "focus_tr64_retnorm", "flat_tr64"),
+    ("FOCUS with planning / without, defaults", "focus_wm1e3", "focus_no_planning"),
+]
+
+
+def final_returns(logs, task, name, steps=50_000):
+    """{seed: final return} of the committed runs of one (task, sweep set), in logs/sweep/ (side by side)
+    and logs/alone/ (runs timed alone).
+
+    The final return is the 20-episode evaluation in logs/reacher_eval20/ where there is one
+    (`train.py --eval DIR --eval_episodes 20`), else the run's last evaluation (3 episodes).
+    Runs that did not reach `steps` are left out.
+    """
+    import re
+    from pathlib import Path
+    from train import read_metrics
+    out = {}
+    files = [f for sub in ("sweep", "alone") for f in Path(logs, sub).glob(f"{task}-{name}-50k-s*.metrics.jsonl")]
+    for f in files:
+        seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
+        summary = run_summary(read_metrics(f), steps)
+        if summary is None:
+            continue
+        eval20 = Path(logs, "reacher_eval20", f"{task}-{name}-s{seed}.eval20.json")
+        out[seed] = json.loads(eval20.read_text())["eval_return_mean"] if eval20.exists() else summary["final"]
+    return dict(sorted(out.items()))
+
+
+def ratio_with_error(top, bottom):
+    """(mean(top) / mean(bottom), its standard error) over independent seeds, by the delta method:
+    se(r) = r * sqrt((se_top / mean_top)^2 + (se_bottom / mean_bottom)^2), se = sample std / sqrt(n).
+    With 3 seeds a side this is a rough guide: it says how far apart two means must be to mean anything."""
+    r = statistics.fmean(top) / statistics.fmean(bottom)
+    rel = lambda xs: statistics.stdev(xs) / math.sqrt(len(xs)) / statistics.fmean(xs)
+    return r, r * math.sqrt(rel(top) ** 2 + rel(bottom) ** 2)
+
+
+def bench_targets(args):
+    table = [f"`python bench.py targets --logs {args.logs}`: final returns of the 50K-frame runs in {args.logs}/sweep and alone "
+             "(reacher_easy on 20 evaluation episodes where reacher_eval20/ has them), mean +- population std over "
+             "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std).", "",
+             "| | " + " | ".join(TARGET_TASKS) + " |", "|" + " --- |" * (len(TARGET_TASKS) + 1),
+             "| DreamerV3 published at 50K (the flat target) | " + " | ".join(f"about {PUBLISHED_50K[t]}" for t in TARGET_TASKS) + " |"]
+    out = {}
+    for label, name in TARGET_ROWS:
+        cells = []
+        for task in TARGET_TASKS:
+            xs = list(final_returns(args.logs, task, name).values())
+            cells.append(f"{statistics.fmean(xs):.1f} +- {statistics.pstdev(xs):.1f} ({len(xs)})" if xs else "not run")
+            if xs:
+                out[f"{task}/{name}"] = {"mean": round(statistics.fmean(xs), 1), "seeds": len(xs)}
+        table.append(f"| {label} | " + " | ".join(cells) + " |")
+    for label, top, bottom in TARGET_RATIOS:
+        cells = []
+        for task in TARGET_TASKS:
+            a, b = (list(final_returns(args.logs, task, n).values()) for n in (top, bottom))
+            if len(a) < 2 or len(b) < 2:
+                cells.append("")
+                continue
+            r, se = ratio_with_error(a, b)
+            cells.append(f"{r:.2f} +- {se:.2f}")
+            out[f"{task}/{top}/{bottom}"] = {"ratio": round(r, 3), "se": round(se, 3)}
+        table.append(f"| {label} | " + " | ".join(cells) + " |")
+    print("\n".join(table))
+    print(json.dumps(out))
 
 
 def run_parallel(cmds, jobs):
@@ -768,6 +860,8 @@ def main(argv=None):
     p.add_argument("--runs", default="runs/sweep", help="where the runs go (one folder each)")
     p.add_argument("--table", default="", help="also write the table to this file")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
+    p = sub.add_parser("targets", help="the results' headline table (returns, FOCUS / flat ratios) from committed run logs")
+    p.add_argument("--logs", default="results/run_logs", help="folder with sweep/ and reacher_eval20/")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
@@ -791,7 +885,7 @@ def main(argv=None):
     p.add_argument("--extra", default="", help='flags added to every set, e.g. --extra "--n_c 4"')
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
-     "random": bench_random, "sweep": bench_sweep, "probe": bench_probe,
+     "random": bench_random, "sweep": bench_sweep, "targets": bench_targets, "probe": bench_probe,
      "wmfit": bench_wmfit, "acfit": bench_acfit}[args.command](args)
 
 

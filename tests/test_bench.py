@@ -1,6 +1,6 @@
 """bench.py learn and sweep --collect_only: the results tables are computed from finished runs only;
 bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible;
-bench.py throughput: its FLOP count of an update."""
+bench.py throughput: its FLOP count of an update; bench.py targets: the headline table from run logs."""
 
 import json
 import math
@@ -125,3 +125,42 @@ def test_every_sweep_set_is_a_valid_command_line():
             field = flag.removeprefix("--")
             parsed, _ = config.parse_args(["--task", "walker_stand", flag, value])
             assert getattr(cfg, field) == getattr(parsed, field), (name, flag)
+
+
+def test_targets_table_from_committed_logs(tmp_path, capsys):
+    """bench.py targets: finals from logs/sweep and logs/alone, a 20-episode evaluation replacing the run's
+    own final where there is one, unfinished runs left out, ratios with their delta-method standard error."""
+    logs = tmp_path / "logs"
+
+    def log(sub, task, name, seed, final, steps=50_000):
+        d = logs / sub
+        d.mkdir(parents=True, exist_ok=True)
+        rows = [{"env_steps": 10_000, "wall_s": 60.0, "eval_return_mean": 1.0},
+                {"env_steps": steps, "wall_s": 600.0, "eval_return_mean": final}]
+        (d / f"{task}-{name}-50k-s{seed}.metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    for seed, final in enumerate([300.0, 400.0, 500.0]):
+        log("sweep", "walker_stand", "flat_tr64", seed, final)
+    log("sweep", "walker_stand", "focus_tr64", 0, 200.0)
+    log("alone", "walker_stand", "focus_tr64", 1, 400.0)
+    log("sweep", "walker_stand", "focus_tr64", 2, 999.0, steps=30_000)          # unfinished: left out
+    log("sweep", "reacher_easy", "flat_tr64", 0, 10.0)
+    (logs / "reacher_eval20").mkdir()
+    (logs / "reacher_eval20" / "reacher_easy-flat_tr64-s0.eval20.json").write_text(json.dumps({"eval_return_mean": 70.0}))
+    bench.main(["targets", "--logs", str(logs)])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_stand/flat_tr64"] == {"mean": 400.0, "seeds": 3}
+    assert summary["walker_stand/focus_tr64"] == {"mean": 300.0, "seeds": 2}
+    assert summary["reacher_easy/flat_tr64"] == {"mean": 70.0, "seeds": 1}
+    # the ratio and its error written out: se = sample std / sqrt(n); se_r = r sqrt(sum (se / mean)^2)
+    top, bottom = [200.0, 400.0], [300.0, 400.0, 500.0]
+    r = (sum(top) / 2) / (sum(bottom) / 3)
+    se_top = math.sqrt(((200 - 300) ** 2 + (400 - 300) ** 2) / 1) / math.sqrt(2)
+    se_bottom = math.sqrt(((300 - 400) ** 2 + 0 + (500 - 400) ** 2) / 2) / math.sqrt(3)
+    se_r = r * math.sqrt((se_top / 300) ** 2 + (se_bottom / 400) ** 2)
+    assert summary["walker_stand/focus_tr64/flat_tr64"] == {"ratio": round(r, 3), "se": round(se_r, 3)}
+    row = next(line for line in lines if line.startswith("| FOCUS / flat, both at 64 |"))
+    assert row == f"| FOCUS / flat, both at 64 | {r:.2f} +- {se_r:.2f} |  |  |"   # one seed of reacher: no ratio
+    row = next(line for line in lines if line.startswith("| flat, --train_ratio 64 |"))
+    assert row == "| flat, --train_ratio 64 | 400.0 +- 81.6 (3) | not run | 70.0 +- 0.0 (1) |"
