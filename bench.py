@@ -386,12 +386,12 @@ TARGET_ROWS = [
     ("FOCUS, --div_std unit", "focus_div_std_unit"),
     ("FOCUS, --train_ratio 64 --div_cst_retnorm true", "focus_tr64_retnorm"),
 ]
-# (label, numerator set, denominator set): the ratio targets (>= 0.95 FOCUS / flat; planning / none >= 1)
+# (label, numerator set, denominator set, target): FOCUS / flat >= 0.95, with planning / without >= 1
 TARGET_RATIOS = [
-    ("FOCUS / flat, defaults", "focus_wm1e3", "flat_wm1e3"),
-    ("FOCUS / flat, both at 64", "focus_tr64", "flat_tr64"),
-    ("FOCUS at 64 with --div_cst_retnorm / flat at 64", "focus_tr64_retnorm", "flat_tr64"),
-    ("FOCUS with planning / without, defaults", "focus_wm1e3", "focus_no_planning"),
+    ("FOCUS / flat, defaults", "focus_wm1e3", "flat_wm1e3", 0.95),
+    ("FOCUS / flat, both at 64", "focus_tr64", "flat_tr64", 0.95),
+    ("FOCUS at 64 with --div_cst_retnorm / flat at 64", "focus_tr64_retnorm", "flat_tr64", 0.95),
+    ("FOCUS with planning / without, defaults", "focus_wm1e3", "focus_no_planning", 1.0),
 ]
 
 
@@ -430,27 +430,31 @@ def ratio_with_error(top, bottom):
 def bench_targets(args):
     table = [f"`python bench.py targets --logs {args.logs}`: final returns of the 50K-frame runs in {args.logs}/sweep and alone "
              "(reacher_easy on 20 evaluation episodes where reacher_eval20/ has them), mean +- population std over "
-             "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std).", "",
-             "| | " + " | ".join(TARGET_TASKS) + " |", "|" + " --- |" * (len(TARGET_TASKS) + 1),
-             "| DreamerV3 published at 50K (the flat target) | " + " | ".join(f"about {PUBLISHED_50K[t]}" for t in TARGET_TASKS) + " |"]
+             "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std). Bold: at or "
+             "above the row's target (the published return for the flat rows, 0.95 for FOCUS / flat, 1 for planning).", "",
+             "| | " + " | ".join(args.tasks) + " |", "|" + " --- |" * (len(args.tasks) + 1),
+             "| DreamerV3 published at 50K (the flat target) | "
+             + " | ".join(f"about {PUBLISHED_50K[t]}" if t in PUBLISHED_50K else "not quoted" for t in args.tasks) + " |"]
     out = {}
     for label, name in TARGET_ROWS:
         cells = []
-        for task in TARGET_TASKS:
+        for task in args.tasks:
             xs = list(final_returns(args.logs, task, name).values())
-            cells.append(f"{statistics.fmean(xs):.1f} +- {statistics.pstdev(xs):.1f} ({len(xs)})" if xs else "not run")
+            cell = f"{statistics.fmean(xs):.1f} +- {statistics.pstdev(xs):.1f} ({len(xs)})" if xs else "not run"
+            met = xs and name.startswith("flat") and statistics.fmean(xs) >= PUBLISHED_50K.get(task, math.inf)
+            cells.append(f"**{cell}**" if met else cell)
             if xs:
                 out[f"{task}/{name}"] = {"mean": round(statistics.fmean(xs), 1), "seeds": len(xs)}
         table.append(f"| {label} | " + " | ".join(cells) + " |")
-    for label, top, bottom in TARGET_RATIOS:
+    for label, top, bottom, target in TARGET_RATIOS:
         cells = []
-        for task in TARGET_TASKS:
+        for task in args.tasks:
             a, b = (list(final_returns(args.logs, task, n).values()) for n in (top, bottom))
             if len(a) < 2 or len(b) < 2:
                 cells.append("")
                 continue
             r, se = ratio_with_error(a, b)
-            cells.append(f"{r:.2f} +- {se:.2f}")
+            cells.append(f"**{r:.2f} +- {se:.2f}**" if r >= target else f"{r:.2f} +- {se:.2f}")
             out[f"{task}/{top}/{bottom}"] = {"ratio": round(r, 3), "se": round(se, 3)}
         table.append(f"| {label} | " + " | ".join(cells) + " |")
     print("\n".join(table))
@@ -862,6 +866,7 @@ def main(argv=None):
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
     p = sub.add_parser("targets", help="the results' headline table (returns, FOCUS / flat ratios) from committed run logs")
     p.add_argument("--logs", default="results/run_logs", help="folder with sweep/ and reacher_eval20/")
+    p.add_argument("--tasks", nargs="+", default=list(TARGET_TASKS))
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
