@@ -390,12 +390,15 @@ TARGET_ROWS = [
     ("FOCUS, --div_cst_retnorm true", "focus_div_cst_retnorm"),
     ("FOCUS, --div_std unit", "focus_div_std_unit"),
     ("FOCUS, --train_ratio 64 --div_cst_retnorm true", "focus_tr64_retnorm"),
+    ("flat, --train_ratio 64 --imag_starts 64", "flat_tr64_s64"),
+    ("FOCUS, --train_ratio 64 --div_cst_retnorm true --imag_starts 64", "focus_tr64_retnorm_s64"),
 ]
 # (label, numerator set, denominator set, target): FOCUS / flat >= 0.95, with planning / without >= 1
 TARGET_RATIOS = [
     ("FOCUS / flat, defaults", "focus_wm1e3", "flat_wm1e3", 0.95),
     ("FOCUS / flat, both at 64", "focus_tr64", "flat_tr64", 0.95),
     ("FOCUS at 64 with --div_cst_retnorm / flat at 64", "focus_tr64_retnorm", "flat_tr64", 0.95),
+    ("the same, both with --imag_starts 64", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
     ("FOCUS with planning / without, defaults", "focus_wm1e3", "focus_no_planning", 1.0),
 ]
 
@@ -445,7 +448,8 @@ def bench_targets(args):
         cells = []
         for task in args.tasks:
             xs = list(final_returns(args.logs, task, name).values())
-            cell = f"{statistics.fmean(xs):.1f} +- {statistics.pstdev(xs):.1f} ({len(xs)})" if xs else "not run"
+            spread = f" +- {statistics.pstdev(xs):.1f}" if len(xs) > 1 else ""   # one seed: no spread known
+            cell = f"{statistics.fmean(xs):.1f}{spread} ({len(xs)})" if xs else "not run"
             met = xs and name.startswith("flat") and statistics.fmean(xs) >= PUBLISHED_50K.get(task, math.inf)
             cells.append(f"**{cell}**" if met else cell)
             if xs:

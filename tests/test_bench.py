@@ -164,4 +164,4 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     assert row == f"| FOCUS / flat, both at 64 | {r:.2f} +- {se_r:.2f} |  |  |"   # one seed of reacher: no ratio
     row = next(line for line in lines if line.startswith("| flat, --train_ratio 64 |"))
     # bold where the flat variant reaches DreamerV3's published 50K return (369 walker_stand, 548 reacher_easy)
-    assert row == "| flat, --train_ratio 64 | **400.0 +- 81.6 (3)** | not run | 70.0 +- 0.0 (1) |"
+    assert row == "| flat, --train_ratio 64 | **400.0 +- 81.6 (3)** | not run | 70.0 (1) |"
