@@ -408,8 +408,9 @@ def final_returns(logs, task, name, steps=50_000):
     and logs/alone/ (runs timed alone).
 
     The final return is the 20-episode evaluation in logs/reacher_eval20/ where there is one
-    (`train.py --eval DIR --eval_episodes 20`), else the run's last evaluation (3 episodes).
-    Runs that did not reach `steps` are left out.
+    (`train.py --eval DIR --eval_episodes 20`), else the run's last evaluation (3 episodes; the few
+    walker_stand runs re-evaluated in logs/walker_eval20/ are left on 3, so that a row's seeds share one footing).
+    Runs that did not reach `steps` are left out; a seed logged in both folders is an error.
     """
     import re
     from pathlib import Path
@@ -418,6 +419,8 @@ def final_returns(logs, task, name, steps=50_000):
     files = [f for sub in ("sweep", "alone") for f in Path(logs, sub).glob(f"{task}-{name}-50k-s*.metrics.jsonl")]
     for f in files:
         seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
+        if seed in out:
+            raise ValueError(f"{task}-{name} seed {seed} is logged twice (sweep/ and alone/): keep one")
         summary = run_summary(read_metrics(f), steps)
         if summary is None:
             continue
@@ -427,12 +430,14 @@ def final_returns(logs, task, name, steps=50_000):
 
 
 def ratio_with_error(top, bottom):
-    """(mean(top) / mean(bottom), its standard error) over independent seeds, by the delta method:
-    se(r) = r * sqrt((se_top / mean_top)^2 + (se_bottom / mean_bottom)^2), se = sample std / sqrt(n).
+    """(r, se(r)) for r = mean(top) / mean(bottom) over independent seeds, by the delta method:
+    se(r)^2 = (se_top / mean_bottom)^2 + (r * se_bottom / mean_bottom)^2, se = sample std / sqrt(n)
+    (the same as r^2 [(se_top / mean_top)^2 + (se_bottom / mean_bottom)^2], without dividing by mean_top).
     With 3 seeds a side this is a rough guide: it says how far apart two means must be to mean anything."""
-    r = statistics.fmean(top) / statistics.fmean(bottom)
-    rel = lambda xs: statistics.stdev(xs) / math.sqrt(len(xs)) / statistics.fmean(xs)
-    return r, r * math.sqrt(rel(top) ** 2 + rel(bottom) ** 2)
+    se = lambda xs: statistics.stdev(xs) / math.sqrt(len(xs))
+    a, b = statistics.fmean(top), statistics.fmean(bottom)
+    r = a / b
+    return r, math.hypot(se(top) / b, r * se(bottom) / b)
 
 
 def bench_targets(args):
