@@ -415,12 +415,13 @@ def final_returns(logs, task, name, steps=50_000):
     import re
     from pathlib import Path
     from train import read_metrics
-    out = {}
+    out, seen = {}, set()
     files = [f for sub in ("sweep", "alone") for f in Path(logs, sub).glob(f"{task}-{name}-50k-s*.metrics.jsonl")]
     for f in files:
         seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
-        if seed in out:
+        if seed in seen:
             raise ValueError(f"{task}-{name} seed {seed} is logged twice (sweep/ and alone/): keep one")
+        seen.add(seed)
         summary = run_summary(read_metrics(f), steps)
         if summary is None:
             continue
@@ -448,13 +449,14 @@ def bench_targets(args):
              "| | " + " | ".join(args.tasks) + " |", "|" + " --- |" * (len(args.tasks) + 1),
              "| DreamerV3 published at 50K (the flat target) | "
              + " | ".join(f"about {PUBLISHED_50K[t]}" if t in PUBLISHED_50K else "not quoted" for t in args.tasks) + " |"]
+    names = {n for _, n in TARGET_ROWS} | {n for _, top, bottom, _ in TARGET_RATIOS for n in (top, bottom)}
+    finals = {(task, n): list(final_returns(args.logs, task, n).values()) for task in args.tasks for n in names}
     out = {}
     for label, name in TARGET_ROWS:
         cells = []
         for task in args.tasks:
-            xs = list(final_returns(args.logs, task, name).values())
-            spread = f" +- {statistics.pstdev(xs):.1f}" if len(xs) > 1 else ""   # one seed: no spread known
-            cell = f"{statistics.fmean(xs):.1f}{spread} ({len(xs)})" if xs else "not run"
+            xs = finals[task, name]
+            cell = f"{mean_std(xs)} ({len(xs)})" if xs else "not run"
             met = xs and name.startswith("flat") and statistics.fmean(xs) >= PUBLISHED_50K.get(task, math.inf)
             cells.append(f"**{cell}**" if met else cell)
             if xs:
@@ -463,7 +465,7 @@ def bench_targets(args):
     for label, top, bottom, target in TARGET_RATIOS:
         cells = []
         for task in args.tasks:
-            a, b = (list(final_returns(args.logs, task, n).values()) for n in (top, bottom))
+            a, b = finals[task, top], finals[task, bottom]
             if len(a) < 2 or len(b) < 2:
                 cells.append("")
                 continue
@@ -502,6 +504,11 @@ def run_summary(rows, steps):
             "minutes": evals[-1]["wall_s"] / 60}
 
 
+def mean_std(xs):
+    """'mean +- population std' of a list of returns, one decimal; the mean alone for one value (no spread known)."""
+    return f"{statistics.fmean(xs):.1f}" + (f" +- {statistics.pstdev(xs):.1f}" if len(xs) > 1 else "")
+
+
 def bench_sweep(args):
     import subprocess
     from pathlib import Path
@@ -537,10 +544,9 @@ def bench_sweep(args):
             if not found:
                 continue
             col = lambda key: [v[key] for v in found.values()]
-            ms = lambda xs: f"{statistics.fmean(xs):.1f}" + (f" +- {statistics.pstdev(xs):.1f}" if len(xs) > 1 else "")
             minutes = statistics.fmean(col("minutes"))
             table.append(f"| {name} | `{' '.join(SWEEP_SETS[name]) or '(defaults)'}` | {task} | "
-                         f"{' '.join(map(str, found))} | {ms(col('final'))} | {ms(col('auc'))} | {minutes:.1f} | "
+                         f"{' '.join(map(str, found))} | {mean_std(col('final'))} | {mean_std(col('auc'))} | {minutes:.1f} | "
                          f"{statistics.fmean(col('auc')) / minutes:.1f} |")
             out[f"{task}/{name}"] = {"final": round(statistics.fmean(col("final")), 1),
                                      "auc": round(statistics.fmean(col("auc")), 1), "seeds": len(found)}
@@ -879,7 +885,7 @@ def main(argv=None):
     p.add_argument("--table", default="", help="also write the table to this file")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
     p = sub.add_parser("targets", help="the results' headline table (returns, FOCUS / flat ratios) from committed run logs")
-    p.add_argument("--logs", default="results/run_logs", help="folder with sweep/ and reacher_eval20/")
+    p.add_argument("--logs", default="results/run_logs", help="folder with sweep/, alone/ and reacher_eval20/")
     p.add_argument("--tasks", nargs="+", default=list(TARGET_TASKS))
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])

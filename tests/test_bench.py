@@ -178,3 +178,8 @@ def test_targets_refuses_a_seed_logged_twice(tmp_path):
             json.dumps({"env_steps": 50_000, "wall_s": 1.0, "eval_return_mean": 1.0}) + "\n")
     with pytest.raises(ValueError, match="logged twice"):
         bench.final_returns(tmp_path, "walker_stand", "flat_tr64")
+    # also when one of the two never finished (it would otherwise be skipped before the check)
+    (tmp_path / "sweep" / "walker_stand-flat_tr64-50k-s0.metrics.jsonl").write_text(
+        json.dumps({"env_steps": 30_000, "wall_s": 1.0, "eval_return_mean": 1.0}) + "\n")
+    with pytest.raises(ValueError, match="logged twice"):
+        bench.final_returns(tmp_path, "walker_stand", "flat_tr64")
