@@ -300,7 +300,9 @@ def bench_learn(args):
 # ----------------------------------------------------------------------------------------------
 
 # Named flag sets on top of the current defaults. `python bench.py sweep --sets NAME ...` reruns any of
-# them; the table in results/sweep.md names the commit and the flags of every row.
+# them; the table in results/sweep.md names the commit and the flags of every row. "defaults" and "flat"
+# follow the defaults by design; every other set must keep running what its committed logs ran, so when a
+# default moves, each set that relied on the old value names it (tests/test_bench.py checks the logs).
 SWEEP_SETS = {
     "defaults": [],                                                   # FOCUS
     # FOCUS with Algorithm 1 line 14 and Eq. 3 as printed (the tiny preset's defaults before the std fix)

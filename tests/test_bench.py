@@ -183,3 +183,32 @@ def test_targets_refuses_a_seed_logged_twice(tmp_path):
         json.dumps({"env_steps": 30_000, "wall_s": 1.0, "eval_return_mean": 1.0}) + "\n")
     with pytest.raises(ValueError, match="logged twice"):
         bench.final_returns(tmp_path, "walker_stand", "flat_tr64")
+
+
+def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
+    """A sweep set names only the flags it changes; the rest come from the defaults of the day. If a default
+    that sets the training budget or the objective changes, every set that relied on it must name the old
+    value, or `bench.py sweep --sets NAME` stops reproducing the logs that results/ reports for NAME. For each
+    committed 50K run config of a set that still exists, the set resolved today must give the logged value of
+    these fields (a field missing from an old log predates its flag, whose "off" value is the code of then).
+    "defaults" and "flat" are the two sets that follow the defaults by design; results/ names their commit."""
+    from pathlib import Path
+    before_the_flag = {"div_cst_retnorm": False, "div_std": "grad", "candidate_action": "keep"}
+    fields = ("train_ratio", "imag_starts", "div_cst_retnorm", "div_std", "candidate_action", "wm_lr", "actor_lr",
+              "critic_lr", "gamma", "horizon", "preference", "planner", "n_c")
+    logs = Path(__file__).resolve().parent.parent / "results" / "run_logs"
+    checked = 0
+    for path in sorted([*(logs / "sweep").glob("*-50k-s*.config.json"), *(logs / "alone").glob("*-50k-s*.config.json")]):
+        task, name = path.name.split("-")[:2]
+        if name not in bench.SWEEP_SETS or name in ("defaults", "flat"):
+            continue
+        logged = json.loads(path.read_text())
+        cfg, _ = config.parse_args(["--task", task, *bench.SWEEP_SETS[name]])
+        for field in fields:
+            want = logged.get(field, before_the_flag.get(field))
+            assert want is not None, (path.name, field)
+            if field == "n_c" and cfg.preference == "off":
+                continue                        # forced to 1 with the flat actor, whatever was logged
+            assert getattr(cfg, field) == want, (path.name, field, getattr(cfg, field), want)
+        checked += 1
+    assert checked >= 100, checked             # the logs are there: a wrong path must not pass
