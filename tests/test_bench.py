@@ -207,8 +207,8 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
         for field in fields:
             want = logged.get(field, before_the_flag.get(field))
             assert want is not None, (path.name, field)
-            if field == "n_c" and cfg.preference == "off":
-                continue                        # forced to 1 with the flat actor, whatever was logged
+            if field in ("n_c", "div_cst_retnorm") and cfg.preference == "off":
+                continue                        # N_c is 1 and there are no L_div, L_cst with the flat actor
             assert getattr(cfg, field) == want, (path.name, field, getattr(cfg, field), want)
         checked += 1
     assert checked >= 100, checked             # the logs are there: a wrong path must not pass
