@@ -360,6 +360,9 @@ SWEEP_SETS = {
     # updates. FOCUS's actor-critic update (N_c candidates per step) is ~75% of its update time at 64.
     "flat_tr64_s64": ["--preference", "off", "--train_ratio", "64", "--imag_starts", "64"],
     "focus_tr64_retnorm_s64": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64"],
+    # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?
+    "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
+                                           "--imag_starts", "64"],
     # a further candidate, not run yet
     "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
     # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates
@@ -394,6 +397,7 @@ TARGET_ROWS = [
     ("FOCUS, --train_ratio 64 --div_cst_retnorm true", "focus_tr64_retnorm"),
     ("flat, --train_ratio 64 --imag_starts 64", "flat_tr64_s64"),
     ("FOCUS, --train_ratio 64 --div_cst_retnorm true --imag_starts 64", "focus_tr64_retnorm_s64"),
+    ("the same, trained without planning", "focus_tr64_retnorm_s64_no_planning"),
 ]
 # (label, numerator set, denominator set, target): FOCUS / flat >= 0.95, with planning / without >= 1
 TARGET_RATIOS = [
@@ -402,6 +406,8 @@ TARGET_RATIOS = [
     ("FOCUS at 64 with --div_cst_retnorm / flat at 64", "focus_tr64_retnorm", "flat_tr64", 0.95),
     ("the same, both with --imag_starts 64", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
     ("FOCUS with planning / without, defaults", "focus_wm1e3", "focus_no_planning", 1.0),
+    ("the same at 64 with 64 starts and --div_cst_retnorm", "focus_tr64_retnorm_s64",
+     "focus_tr64_retnorm_s64_no_planning", 1.0),
 ]
 
 
