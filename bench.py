@@ -303,58 +303,69 @@ def bench_learn(args):
 # them; the table in results/sweep.md names the commit and the flags of every row. "defaults" and "flat"
 # follow the defaults by design; every other set must keep running what its committed logs ran, so when a
 # default moves, each set that relied on the old value names it (tests/test_bench.py checks the logs).
+# The tiny preset moved from train_ratio 32, 128 imagination starts and L_div, L_cst not divided by the
+# return scale to 64 / 64 / divided (config.py); the sets run before that carry the old three through at_32.
+BEFORE_64 = {"--train_ratio": "32", "--imag_starts": "128", "--div_cst_retnorm": "false"}
+
+
+def at_32(*flags):
+    """flags, plus the old value of each default in BEFORE_64 that they do not name themselves"""
+    named = set(flags[0::2])
+    return [*flags, *(x for flag, value in BEFORE_64.items() if flag not in named for x in (flag, value))]
+
+
 SWEEP_SETS = {
     "defaults": [],                                                   # FOCUS
     # FOCUS with Algorithm 1 line 14 and Eq. 3 as printed (the tiny preset's defaults before the std fix)
-    "focus_letter": ["--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"],
+    "focus_letter": at_32("--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"),
     "flat": ["--preference", "off"],                                  # DreamerV3's flat actor
     # The sets below that name --wm_lr 3e-4 were run while it was the tiny default (before the world
     # model's 1e-3); they name it so that a rerun measures the same configuration.
-    "flat_wm3e4": ["--preference", "off", "--wm_lr", "3e-4"],
+    "flat_wm3e4": at_32("--preference", "off", "--wm_lr", "3e-4"),
     # DreamerV3's 2023 rates and discount (the tiny preset's defaults before the learning issue)
-    "flat_dreamerv3_rates": ["--preference", "off", "--wm_lr", "1e-4", "--actor_lr", "3e-5", "--critic_lr", "3e-5",
-                             "--gamma", "0.996996996996997"],
+    "flat_dreamerv3_rates": at_32("--preference", "off", "--wm_lr", "1e-4", "--actor_lr", "3e-5", "--critic_lr", "3e-5",
+                                  "--gamma", "0.996996996996997"),
     # the walker_stand sweep of results/sweep.md (made while the actor's default was 1e-4)
-    "focus_actor1e4": ["--actor_lr", "1e-4", "--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"],
-    "flat_actor1e4": ["--preference", "off", "--actor_lr", "1e-4", "--wm_lr", "3e-4"],
-    "flat_actor1e4_slowreg01": ["--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1", "--wm_lr", "3e-4"],
-    "flat_actor1e4_baseline": ["--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true", "--wm_lr", "3e-4"],
-    "flat_actor1e4_old": ["--preference", "off", "--actor_lr", "1e-4", "--wm_lr", "3e-4"],   # the same flags at an older commit
-    "flat_actor3e4": ["--preference", "off", "--actor_lr", "3e-4", "--wm_lr", "3e-4"],
+    "focus_actor1e4": at_32("--actor_lr", "1e-4", "--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"),
+    "flat_actor1e4": at_32("--preference", "off", "--actor_lr", "1e-4", "--wm_lr", "3e-4"),
+    "flat_actor1e4_slowreg01": at_32("--preference", "off", "--actor_lr", "1e-4", "--slow_critic_scale", "0.1", "--wm_lr", "3e-4"),
+    "flat_actor1e4_baseline": at_32("--preference", "off", "--actor_lr", "1e-4", "--actor_baseline", "true", "--wm_lr", "3e-4"),
+    "flat_actor1e4_old": at_32("--preference", "off", "--actor_lr", "1e-4", "--wm_lr", "3e-4"),   # the same flags at an older commit
+    "flat_actor3e4": at_32("--preference", "off", "--actor_lr", "3e-4", "--wm_lr", "3e-4"),
     # FOCUS (actor 3e-4, line 14 and Eq. 3 as printed): independent vs shared latent noise of the N_c candidates
-    "focus_shared_noise": ["--shared_noise", "true", "--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"],
+    "focus_shared_noise": at_32("--shared_noise", "true", "--candidate_action", "keep", "--div_std", "grad", "--wm_lr", "3e-4"),
     # FOCUS: line 14 chooses the prompt, the trajectory continues with a fresh action of it (focus.Focus.imagine)
-    "focus_resample": ["--candidate_action", "resample", "--div_std", "grad", "--wm_lr", "3e-4"],
+    "focus_resample": at_32("--candidate_action", "resample", "--div_std", "grad", "--wm_lr", "3e-4"),
     # L_div on the means only (its KLs see the std as a constant): L_div raises the std without bound
-    "focus_div_std_detach": ["--div_std", "detach", "--candidate_action", "keep", "--wm_lr", "3e-4"],
+    "focus_div_std_detach": at_32("--div_std", "detach", "--candidate_action", "keep", "--wm_lr", "3e-4"),
     # (with wm_lr 3e-4: the tiny defaults from commit 5c3d08a until the world model's 1e-3)
-    "focus_div_std_detach_resample": ["--div_std", "detach", "--candidate_action", "resample", "--wm_lr", "3e-4"],
+    "focus_div_std_detach_resample": at_32("--div_std", "detach", "--candidate_action", "resample", "--wm_lr", "3e-4"),
     # the world model's rate 1e-3 (the tiny default since): at 3e-4 its reward head on reacher_easy
     # predicts the mean reward for the first ~3,000 updates (`bench.py wmfit`), a 50K run's whole budget
-    "flat_wm1e3": ["--preference", "off", "--wm_lr", "1e-3"],
-    "focus_wm1e3": ["--wm_lr", "1e-3"],
+    "flat_wm1e3": at_32("--preference", "off", "--wm_lr", "1e-3"),
+    "focus_wm1e3": at_32("--wm_lr", "1e-3"),
     # where FOCUS loses to its flat variant (walker_stand, results/sweep.md): the prompt as input without the
     # choice among candidates (one candidate, so no L_div / L_cst either), and the choice without L_div / L_cst
-    "focus_nc1": ["--n_c", "1"],
-    "focus_no_div_cst": ["--div_scale", "0", "--cst_scale", "0"],
+    "focus_nc1": at_32("--n_c", "1"),
+    "focus_no_div_cst": at_32("--div_scale", "0", "--cst_scale", "0"),
     # L_div / L_cst without their gradient into the prompts (pi_phi1 learns from the return alone), and
     # with L_div's alone (L_cst is smallest when every unit is selected)
-    "focus_div_cst_prompt_grad_none": ["--div_cst_prompt_grad", "none"],
-    "focus_div_cst_prompt_grad_div": ["--div_cst_prompt_grad", "div"],
+    "focus_div_cst_prompt_grad_none": at_32("--div_cst_prompt_grad", "none"),
+    "focus_div_cst_prompt_grad_div": at_32("--div_cst_prompt_grad", "div"),
     # Eq. 3-4's indicators as indicator functions (no gradient): u reaches pi_phi1 as the policy's input only
-    "focus_indicator_constant": ["--div_cst_indicator", "constant"],
+    "focus_indicator_constant": at_32("--div_cst_indicator", "constant"),
     # pi_phi2 starts as the flat actor: its weights on the prompt u start at zero
-    "focus_prompt_zero_init": ["--prompt_input_init", "zero"],
+    "focus_prompt_zero_init": at_32("--prompt_input_init", "zero"),
     # Fig. 5a's "w/o planning" on the sweep's footing: the same FOCUS, trained and evaluated with the policy alone
-    "focus_no_planning": ["--planner", "policy"],
+    "focus_no_planning": at_32("--planner", "policy"),
     # twice the updates per frame (at 32 the critic's value, and the imagined return it is trained on, stay below
     # the returns obtained; the speed work made room)
-    "flat_tr64": ["--preference", "off", "--train_ratio", "64"],
-    "focus_tr64": ["--train_ratio", "64"],
+    "flat_tr64": at_32("--preference", "off", "--train_ratio", "64"),
+    "focus_tr64": at_32("--train_ratio", "64"),
     # Fig. 5a's "w/o planning" at twice the updates: is planning still worth its cost at train_ratio 64?
-    "focus_tr64_no_planning": ["--planner", "policy", "--train_ratio", "64"],
+    "focus_tr64_no_planning": at_32("--planner", "policy", "--train_ratio", "64"),
     # at 64 as well, L_div and L_cst divided by the return scale (walker_stand seed 2 at 64 widened its std as S grew)
-    "focus_tr64_retnorm": ["--train_ratio", "64", "--div_cst_retnorm", "true"],
+    "focus_tr64_retnorm": at_32("--train_ratio", "64", "--div_cst_retnorm", "true"),
     # train_ratio 64 at the time cost of fewer imagination starts: 64 of the B*T = 512 (128 at the defaults), so
     # that the imagined starts per env frame stay those of the defaults while the world model gets twice the
     # updates. FOCUS's actor-critic update (N_c candidates per step) is ~75% of its update time at 64.
@@ -364,17 +375,17 @@ SWEEP_SETS = {
     "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
                                            "--imag_starts", "64"],
     # a further candidate, not run yet
-    "flat_all_starts": ["--preference", "off", "--imag_starts", "0"],
+    "flat_all_starts": at_32("--preference", "off", "--imag_starts", "0"),
     # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates
-    "flat_critic1e3": ["--preference", "off", "--critic_lr", "1e-3"],
-    "focus_critic1e3": ["--critic_lr", "1e-3"],
+    "flat_critic1e3": at_32("--preference", "off", "--critic_lr", "1e-3"),
+    "focus_critic1e3": at_32("--critic_lr", "1e-3"),
     # L_div's KLs at unit std (bounded; Eq. 3's grow as 1 / std^2 while the policy sharpens)
-    "focus_div_std_unit": ["--div_std", "unit"],
+    "focus_div_std_unit": at_32("--div_std", "unit"),
     # L_div, L_cst divided by the return scale S as the return is (Eq. 5's 1 : 1 weighting against V^lambda)
-    "focus_div_cst_retnorm": ["--div_cst_retnorm", "true"],
+    "focus_div_cst_retnorm": at_32("--div_cst_retnorm", "true"),
     # the action's clip differentiated as the clipped action (zero gradient beyond the edge), not straight-through
-    "focus_clip": ["--action_clip_grad", "clip"],
-    "flat_clip": ["--preference", "off", "--action_clip_grad", "clip"],
+    "focus_clip": at_32("--action_clip_grad", "clip"),
+    "flat_clip": at_32("--preference", "off", "--action_clip_grad", "clip"),
 }
 
 
@@ -384,30 +395,29 @@ SWEEP_SETS = {
 
 TARGET_TASKS = ("walker_stand", "cartpole_balance", "reacher_easy")
 PUBLISHED_50K = {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548}   # DreamerV3, read off its curves
-# (label, sweep set) rows; the current defaults' runs carry the name of the set that introduced them
+# (label, sweep set) rows: each names what sets it apart, "/ S" = L_div and L_cst divided by the return scale
 TARGET_ROWS = [
-    ("flat, defaults (train_ratio 32)", "flat_wm1e3"),
-    ("flat, --train_ratio 64", "flat_tr64"),
-    ("flat, --critic_lr 1e-3", "flat_critic1e3"),
-    ("FOCUS, defaults", "focus_wm1e3"),
-    ("FOCUS trained without planning", "focus_no_planning"),
-    ("FOCUS, --train_ratio 64", "focus_tr64"),
-    ("FOCUS, --div_cst_retnorm true", "focus_div_cst_retnorm"),
-    ("FOCUS, --div_std unit", "focus_div_std_unit"),
-    ("FOCUS, --train_ratio 64 --div_cst_retnorm true", "focus_tr64_retnorm"),
-    ("flat, --train_ratio 64 --imag_starts 64", "flat_tr64_s64"),
-    ("FOCUS, --train_ratio 64 --div_cst_retnorm true --imag_starts 64", "focus_tr64_retnorm_s64"),
-    ("the same, trained without planning", "focus_tr64_retnorm_s64_no_planning"),
+    ("flat, defaults (train_ratio 64, 64 imagination starts)", "flat_tr64_s64"),
+    ("flat, train_ratio 64, 128 starts", "flat_tr64"),
+    ("flat, train_ratio 32, 128 starts (the previous defaults)", "flat_wm1e3"),
+    ("flat, train_ratio 32, 128 starts, --critic_lr 1e-3", "flat_critic1e3"),
+    ("FOCUS, defaults (train_ratio 64, 64 starts, / S)", "focus_tr64_retnorm_s64"),
+    ("FOCUS, defaults, trained without planning", "focus_tr64_retnorm_s64_no_planning"),
+    ("FOCUS, train_ratio 64, 128 starts, / S", "focus_tr64_retnorm"),
+    ("FOCUS, train_ratio 64, 128 starts", "focus_tr64"),
+    ("FOCUS, train_ratio 32, 128 starts (the previous defaults)", "focus_wm1e3"),
+    ("FOCUS, the previous defaults trained without planning", "focus_no_planning"),
+    ("FOCUS, train_ratio 32, 128 starts, / S", "focus_div_cst_retnorm"),
+    ("FOCUS, train_ratio 32, 128 starts, --div_std unit", "focus_div_std_unit"),
 ]
 # (label, numerator set, denominator set, target): FOCUS / flat >= 0.95, with planning / without >= 1
 TARGET_RATIOS = [
-    ("FOCUS / flat, defaults", "focus_wm1e3", "flat_wm1e3", 0.95),
-    ("FOCUS / flat, both at 64", "focus_tr64", "flat_tr64", 0.95),
-    ("FOCUS at 64 with --div_cst_retnorm / flat at 64", "focus_tr64_retnorm", "flat_tr64", 0.95),
-    ("the same, both with --imag_starts 64", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
-    ("FOCUS with planning / without, defaults", "focus_wm1e3", "focus_no_planning", 1.0),
-    ("the same at 64 with 64 starts and --div_cst_retnorm", "focus_tr64_retnorm_s64",
-     "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
+    ("FOCUS with planning / without, defaults", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS / flat, train_ratio 64, 128 starts (FOCUS / S)", "focus_tr64_retnorm", "flat_tr64", 0.95),
+    ("FOCUS / flat, train_ratio 64, 128 starts", "focus_tr64", "flat_tr64", 0.95),
+    ("FOCUS / flat, the previous defaults", "focus_wm1e3", "flat_wm1e3", 0.95),
+    ("FOCUS with planning / without, the previous defaults", "focus_wm1e3", "focus_no_planning", 1.0),
 ]
 
 

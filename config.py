@@ -28,7 +28,7 @@ import torch
 # Defaults are the `tiny` preset: humanoid on two CPU cores in minutes.
 # NOTE (not in the paper): its learning rates (1e-3 for the world model, 3e-4 for the actor and critic) and gamma = 0.99
 # differ from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more updates;
-# the tiny preset makes about 3,000 in 50K frames. With DreamerV3's values the mean imagined return
+# the tiny preset makes about 5,900 in 50K frames. With DreamerV3's values the mean imagined return
 # (the critic's target) was still 4-5 after 50K frames on walker_stand and cartpole_balance
 # (results/run_logs/commit_5d3265c), far below the discounted returns obtained there. gamma = 0.99
 # is TD-MPC2's rule for 500-decision episodes: a value that a short run can bootstrap. The actor's 3e-4
@@ -36,8 +36,17 @@ import torch
 # The world model's 1e-3 (not 3e-4): at 3e-4 a fresh world model fitted on a reacher_easy replay
 # still predicts the mean reward on rewarded and unrewarded steps alike after 2,000 updates and has
 # not learned where the target is (`python bench.py wmfit RUN`; results/sweep.md), so a 50K run's
-# ~3,000 updates end about when its reward model starts to work. With 1e-3 the flat variant is higher
+# ~3,000 updates at train_ratio 32 end about when its reward model starts to work. With 1e-3 the flat variant is higher
 # on every seed of reacher_easy, walker_stand and cartpole_balance (3 seeds each; results/README.md).
+# NOTE (not in the paper): train_ratio 64 with imagination from 64 of the B*T = 512 replayed states (the
+# previous defaults: 32 with 128). The world model gets twice the updates per frame, the actor-critic the same imagined
+# starts per frame (2 x 64 per 16 frames against 1 x 128), so the run costs the world model's share more, not
+# twice. At 32 the flat variant was below DreamerV3's published 50K returns on cartpole_balance and reacher_easy
+# (461 / 481, 260 / 548) and FOCUS was at 0.72 +- 0.08 of it on walker_stand; at 64 with 64 starts (and L_div,
+# L_cst divided by S, below; 50K frames, 3 seeds each, results/README.md) flat 485 / 549 / 441 on walker_stand /
+# cartpole_balance / reacher_easy, FOCUS 620 / 571 / 470 (398 / 499 / 214 at 32), FOCUS / flat 1.28 / 1.04 / 1.07
+# (cheetah_run, not tuned on, one seed: FOCUS 195 against 200 at 32). With 128 starts at 64 the flat
+# variant is higher still (549 / 598 / 654), but a FOCUS run then takes longer than the 20-minute budget alone.
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
 # "8M frames"; with action_repeat=2 the agent makes half as many decisions.
 
@@ -55,7 +64,7 @@ class Config:
     logdir: str = field(default="", metadata={"help": "output directory; empty = runs/<task>/<YYYYmmdd-HHMMSS>"})
     steps: int = field(default=20_000, metadata={"help": "total budget in env frames (simulator control steps), prefill included"})
     prefill: int = field(default=2_500, metadata={"help": "env frames of random-action episodes collected before training"})
-    train_ratio: float = field(default=32.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
+    train_ratio: float = field(default=64.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
     eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
     log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
@@ -80,7 +89,7 @@ class Config:
     rep_scale: float = field(default=0.1, metadata={"help": "weight of the representation KL loss (Eq. 8)"})
     unimix: float = field(default=0.01, metadata={"help": "uniform mixture on every categorical (0.01 in DreamerV3)"})
     # ---- behaviour (Sections 3.2-3.3) ----
-    imag_starts: int = field(default=128, metadata={"help": "posterior states of the B*T batch that start imagination (0 = all)"})
+    imag_starts: int = field(default=64, metadata={"help": "posterior states of the B*T batch that start imagination (0 = all)"})
     horizon: int = field(default=15, metadata={"help": "H: imagination horizon"})
     gamma: float = field(default=0.99, metadata={"help": "discount factor (paper preset: DreamerV3's 1 - 1/333)"})
     lam: float = field(default=0.95, metadata={"help": "lambda of the lambda-returns"})
@@ -139,15 +148,16 @@ class Config:
     div_cst_norm: str = field(default="mean", metadata={"help": "L_div, L_cst: mean (per prompt pair and action dim) | sum (Eq. 3-4 literally)"})
     # NOTE (not in the paper): Eq. 5 adds L_div and L_cst to the raw V^lambda at weight 1; the return term is
     # divided by S (DreamerV3), which raises their weight against it S-fold (S grows from 1 to 10-65 over a
-    # 50K run). --div_cst_retnorm true divides them by S as well, keeping Eq. 5's ratio. On two runs' frozen
-    # models and data (`bench.py acfit`, one seed each) a fresh FOCUS learner with it reaches what the flat one
-    # does (walker_stand 454.5 / 479.6 with the policy / SMC, defaults 200.9 / 330.6; reacher_easy 572.4 / 660.4,
-    # defaults 382.8 / 539.4). Trained with it (50K, 3 seeds each, results/sweep.md): walker_stand
-    # 520.4 +- 122.6 against 398.4 +- 41.0, cartpole_balance 483.2 +- 77.1 against 498.5 +- 25.8, but
-    # reacher_easy 116.5 +- 56.7 against 214.1 +- 14.3 (20 episodes; every seed below every seed of the
-    # defaults, as with --div_std unit), and cheetah_run (not tuned on, one seed) 98.6 against 199.6: not a
-    # gain on every task, so it is an option and the tiny default stays False.
-    div_cst_retnorm: bool = field(default=False, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda)"})
+    # 50K run). The tiny default divides them by S as well, keeping Eq. 5's ratio; False is Eq. 5 beside
+    # DreamerV3's normalised return. On two runs' frozen models and data (`bench.py acfit`, one seed each) a
+    # fresh FOCUS learner with it reaches what the flat one does (walker_stand 454.5 / 479.6 with the policy /
+    # SMC, without it 200.9 / 330.6; reacher_easy 572.4 / 660.4, without it 382.8 / 539.4). Trained with it
+    # (50K, 3 seeds each, results/sweep.md): at train_ratio 32 walker_stand 520.4 +- 122.6 against 398.4 +- 41.0,
+    # cartpole_balance 483.2 +- 77.1 against 498.5 +- 25.8, but reacher_easy 116.5 +- 56.7 against 214.1 +- 14.3
+    # and cheetah_run (one seed) 98.6 against 199.6; at 64 with 128 starts 606.4 / 551.6 / 426.2 against 336.8 /
+    # 523.3 / 488.4 without it (walker_stand's spread 181 -> 104). At the tiny defaults (64 with 64 starts) with
+    # it: 620.2 / 571.2 / 470.4; not measured there without it.
+    div_cst_retnorm: bool = field(default=True, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda); false = Eq. 5 beside the normalised return"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
     critic_lr: float = field(default=3e-4, metadata={"help": "critic Adam learning rate (paper preset: 3e-5)"})
@@ -186,10 +196,10 @@ PRESETS = {
     # 2-layer MLPs, CNN depth 32) and the paper's budget on Humanoid (8M frames, 10 eval episodes).
     "paper": dict(
         steps=8_000_000, prefill=5_000, obs="pixels",
-        # DreamerV3's rates and discount (tuned for 10^4-10^6 updates; the tiny preset makes ~3,000)
+        # DreamerV3's rates and discount (tuned for 10^4-10^6 updates; the tiny preset makes ~5,900 in 50K frames)
         wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5, gamma=1 - 1 / 333,
-        # Algorithm 1 line 14 and Eq. 3 as printed (the tiny preset's departures are measured at its size only)
-        candidate_action="keep", div_std="grad",
+        # Algorithm 1 line 14, Eq. 3 and Eq. 5 as printed (the tiny preset's departures are measured at its size only)
+        candidate_action="keep", div_std="grad", div_cst_retnorm=False,
         # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
         # a policy step is 2 frames, so 256 replayed steps per frame.
         train_ratio=256.0,

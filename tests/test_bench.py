@@ -160,14 +160,14 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     se_bottom = math.sqrt(((300 - 400) ** 2 + 0 + (500 - 400) ** 2) / 2) / math.sqrt(3)
     se_r = r * math.sqrt((se_top / 300) ** 2 + (se_bottom / 400) ** 2)
     assert summary["walker_stand/focus_tr64/flat_tr64"] == {"ratio": round(r, 3), "se": round(se_r, 3)}
-    row = next(line for line in lines if line.startswith("| FOCUS / flat, both at 64 |"))
-    assert row == f"| FOCUS / flat, both at 64 | {r:.2f} +- {se_r:.2f} |  |  |"   # one seed of reacher: no ratio
+    row = next(line for line in lines if line.startswith("| FOCUS / flat, train_ratio 64, 128 starts |"))
+    assert row == f"| FOCUS / flat, train_ratio 64, 128 starts | {r:.2f} +- {se_r:.2f} |  |  |"   # one seed of reacher: no ratio
     # a return of 0 on top is a ratio of 0 with an error, not a division by zero
     r0, se0 = bench.ratio_with_error([0.0, 0.0], [300.0, 500.0])
     assert r0 == 0.0 and se0 == 0.0
-    row = next(line for line in lines if line.startswith("| flat, --train_ratio 64 |"))
+    row = next(line for line in lines if line.startswith("| flat, train_ratio 64, 128 starts |"))
     # bold where the flat variant reaches DreamerV3's published 50K return (369 walker_stand, 548 reacher_easy)
-    assert row == "| flat, --train_ratio 64 | **400.0 +- 81.6 (3)** | not run | 70.0 (1) |"
+    assert row == "| flat, train_ratio 64, 128 starts | **400.0 +- 81.6 (3)** | not run | 70.0 (1) |"
 
 
 def test_targets_refuses_a_seed_logged_twice(tmp_path):

@@ -38,19 +38,22 @@ def test_defaults_are_tiny_preset():
     assert re.fullmatch(r"runs/humanoid_walk/\d{8}-\d{6}", Path(cfg.logdir).as_posix())
     assert args.resume is None and args.eval is None
     # a few tiny values the brief fixes
-    assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 32.0, 128, 4, 64)
+    assert (cfg.steps, cfg.prefill, cfg.train_ratio, cfg.deter, cfg.n_c, cfg.n_p) == (20_000, 2_500, 64.0, 128, 4, 64)
+    # twice the updates per frame at the old imagination per frame, L_div and L_cst divided by S (NOTE in config.py)
+    assert (cfg.imag_starts, cfg.div_cst_retnorm) == (64, True)
     # the tiny preset's rates and discount (NOTE in config.py), not DreamerV3's
     assert (cfg.wm_lr, cfg.actor_lr, cfg.critic_lr, cfg.gamma) == (1e-3, 3e-4, 3e-4, 0.99)
     assert (cfg.div_cst_norm, cfg.smc_temp, cfg.smc_retnorm) == ("mean", 1.0, False)
 
 
 def test_tiny_departs_from_line_14_and_eq_3_and_the_paper_preset_keeps_them():
-    """The tiny preset resamples the kept candidate's action and detaches L_div's std (the NOTE in
-    config.py); the paper preset keeps Algorithm 1 line 14 and Eq. 3 as printed."""
+    """The tiny preset resamples the kept candidate's action, detaches L_div's std and divides L_div, L_cst
+    by the return scale (the NOTEs in config.py); the paper preset keeps Algorithm 1 line 14, Eq. 3 and
+    Eq. 5 as printed."""
     tiny, _ = parse_args([])
     paper, _ = parse_args(["--config", "paper"])
-    assert (tiny.candidate_action, tiny.div_std) == ("resample", "detach")
-    assert (paper.candidate_action, paper.div_std) == ("keep", "grad")
+    assert (tiny.candidate_action, tiny.div_std, tiny.div_cst_retnorm) == ("resample", "detach", True)
+    assert (paper.candidate_action, paper.div_std, paper.div_cst_retnorm) == ("keep", "grad", False)
 
 
 def test_paper_preset():
