@@ -374,6 +374,8 @@ SWEEP_SETS = {
     # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?
     "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
                                            "--imag_starts", "64"],
+    # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
+    "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # a further candidate, not run yet
     "flat_all_starts": at_32("--preference", "off", "--imag_starts", "0"),
     # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates
