@@ -127,6 +127,17 @@ def test_every_sweep_set_is_a_valid_command_line():
             assert getattr(cfg, field) == getattr(parsed, field), (name, flag)
 
 
+def test_at_32_pins_the_old_defaults_a_set_does_not_name():
+    """The sets run before the tiny defaults moved to train_ratio 64 / 64 starts / L_div, L_cst over S keep
+    the old value of each of the three that they do not name, and keep their own where they name one."""
+    assert bench.at_32("--train_ratio", "64") == ["--train_ratio", "64", "--imag_starts", "128",
+                                                  "--div_cst_retnorm", "false"]
+    old, _ = config.parse_args(["--task", "walker_stand", *bench.SWEEP_SETS["focus_wm1e3"]])
+    new, _ = config.parse_args(["--task", "walker_stand", *bench.SWEEP_SETS["defaults"]])
+    assert (old.train_ratio, old.imag_starts, old.div_cst_retnorm) == (32.0, 128, False)
+    assert (new.train_ratio, new.imag_starts, new.div_cst_retnorm) == (64.0, 64, True)
+
+
 def test_targets_table_from_committed_logs(tmp_path, capsys):
     """bench.py targets: finals from logs/sweep and logs/alone, a 20-episode evaluation replacing the run's
     own final where there is one, unfinished runs left out, ratios with their delta-method standard error."""
