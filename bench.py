@@ -366,9 +366,10 @@ SWEEP_SETS = {
     "focus_tr64_no_planning": at_32("--planner", "policy", "--train_ratio", "64"),
     # at 64 as well, L_div and L_cst divided by the return scale (walker_stand seed 2 at 64 widened its std as S grew)
     "focus_tr64_retnorm": at_32("--train_ratio", "64", "--div_cst_retnorm", "true"),
-    # train_ratio 64 at the time cost of fewer imagination starts: 64 of the B*T = 512 (128 at the defaults), so
-    # that the imagined starts per env frame stay those of the defaults while the world model gets twice the
-    # updates. FOCUS's actor-critic update (N_c candidates per step) is ~75% of its update time at 64.
+    # train_ratio 64 at the time cost of fewer imagination starts: 64 of the B*T = 512 (128 at the previous
+    # defaults), so that the imagined starts per env frame stay those of train_ratio 32 while the world model gets
+    # twice the updates (the tiny defaults since). FOCUS's actor-critic update (N_c candidates per step) is ~75%
+    # of its update time at 64.
     "flat_tr64_s64": ["--preference", "off", "--train_ratio", "64", "--imag_starts", "64"],
     "focus_tr64_retnorm_s64": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64"],
     # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?

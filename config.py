@@ -40,8 +40,10 @@ import torch
 # on every seed of reacher_easy, walker_stand and cartpole_balance (3 seeds each; results/README.md).
 # NOTE (not in the paper): train_ratio 64 with imagination from 64 of the B*T = 512 replayed states (the
 # previous defaults: 32 with 128). The world model gets twice the updates per frame, the actor-critic the same imagined
-# starts per frame (2 x 64 per 16 frames against 1 x 128), so the run costs the world model's share more, not
-# twice. At 32 the flat variant was below DreamerV3's published 50K returns on cartpole_balance and reacher_easy
+# starts per frame (2 x 64 per 16 frames against 1 x 128). Small batches do not halve the cost, though: per
+# update FOCUS's actor-critic takes 114-146 ms with 64 starts against 173-205 with 128 (train_ratio 64, side by
+# side, results/run_logs), so a FOCUS run's update time grows by about half over train_ratio 32, not by the world
+# model's share alone. At 32 the flat variant was below DreamerV3's published 50K returns on cartpole_balance and reacher_easy
 # (461 / 481, 260 / 548) and FOCUS was at 0.72 +- 0.08 of it on walker_stand; at 64 with 64 starts (and L_div,
 # L_cst divided by S, below; 50K frames, 3 seeds each, results/README.md) flat 485 / 549 / 441 on walker_stand /
 # cartpole_balance / reacher_easy, FOCUS 620 / 571 / 470 (398 / 499 / 214 at 32), FOCUS / flat 1.28 / 1.04 / 1.07

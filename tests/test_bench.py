@@ -5,6 +5,9 @@ bench.py throughput: its FLOP count of an update; bench.py targets: the headline
 import json
 import math
 import statistics
+from pathlib import Path
+
+import pytest
 
 import bench
 import config
@@ -96,7 +99,6 @@ def test_world_model_report_measures_what_it_names():
 
 
 def test_wmfit_refuses_a_bad_set(tmp_path):
-    import pytest
     with pytest.raises(SystemExit, match="NAME=NUMBER"):
         bench.main(["wmfit", str(tmp_path), "--set", "no_such_flag=1"])
 
@@ -182,7 +184,6 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
 
 
 def test_targets_refuses_a_seed_logged_twice(tmp_path):
-    import pytest
     for sub in ("sweep", "alone"):
         (tmp_path / sub).mkdir()
         (tmp_path / sub / "walker_stand-flat_tr64-50k-s0.metrics.jsonl").write_text(
@@ -203,7 +204,6 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
     committed 50K run config of a set that still exists, the set resolved today must give the logged value of
     these fields (a field missing from an old log predates its flag, whose "off" value is the code of then).
     "defaults" and "flat" are the two sets that follow the defaults by design; results/ names their commit."""
-    from pathlib import Path
     before_the_flag = {"div_cst_retnorm": False, "div_std": "grad", "candidate_action": "keep"}
     fields = ("train_ratio", "imag_starts", "div_cst_retnorm", "div_std", "candidate_action", "wm_lr", "actor_lr",
               "critic_lr", "gamma", "horizon", "preference", "planner", "n_c")
