@@ -17,9 +17,11 @@
     python bench.py acfit runs/a --sets flat defaults --seeds 0 1 --updates 1500
                                   # fresh actor-critics trained on run a's frozen world model and replay,
                                   # then evaluated: is a run held back by its learner or by its data?
+    python bench.py planeval runs/a runs/b --planners smc policy --episodes 20
+                                  # trained runs' checkpoints acting with each planner on the same episodes
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
-The models are untrained (except in probe, wmfit and acfit): the cost of a planning call or an update does not depend on the weights.
+The models are untrained (except in probe, wmfit, acfit and planeval): the cost of a planning call or an update does not depend on the weights.
 """
 import argparse
 import dataclasses
@@ -872,6 +874,46 @@ def bench_acfit(args):
     print(json.dumps({"run": args.run, "updates": args.updates, "rows": rows}))
 
 
+# ----------------------------------------------------------------------------------------------
+# planeval: the same checkpoints acting through different planners (results/sweep.md)
+# ----------------------------------------------------------------------------------------------
+
+def bench_planeval(args):
+    """Evaluate trained runs' checkpoints with each planner of --planners on the same episodes: the
+    evaluation env seeds and generator seed of `python train.py --eval DIR`, so each cell is the number
+    that command prints with --planner P (and --extra). Nothing is written into the runs. This separates
+    what planning does at acting time from what it did to the run through the data it collected.
+    One JSON file per (run, planner) under --out when given, named eval{N}-{run}-{planner}{--tag}.json."""
+    from pathlib import Path
+    from config import parse_args
+    from train import run_eval
+    out_dir = Path(args.out) if args.out else None
+    if out_dir:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    print(f"{args.episodes} evaluation episodes per cell{', flags ' + args.extra if args.extra else ''}")
+    print("| run | " + " | ".join(args.planners) + " |")
+    print("| --- |" + " --- |" * len(args.planners))
+    rows = {}
+    for run in args.runs:
+        _, wm, agent, _ = load_run(run)   # sizes and weights from the run; the planner flags from the line below
+        cells = {}
+        for planner in args.planners:
+            cfg, _ = parse_args(["--eval", run, "--planner", planner, "--eval_episodes", str(args.episodes),
+                                 *shlex.split(args.extra), "--device", "cpu"])
+            result = run_eval(cfg, wm, agent, torch.Generator().manual_seed(cfg.seed + 2))   # train.py --eval's seed
+            cells[planner] = result
+            if out_dir:
+                name = f"eval{args.episodes}-{Path(run).name}-{planner}{args.tag}.json"
+                (out_dir / name).write_text(json.dumps(result, indent=2) + "\n")
+        rows[run] = {p: c["eval_return_mean"] for p, c in cells.items()}
+        print(f"| {run} | " + " | ".join(f"{c['eval_return_mean']:.1f} +- {c['eval_return_std']:.1f}"
+                                         for c in cells.values()) + " |", flush=True)
+    if len(rows) > 1:
+        mean = {p: statistics.fmean(r[p] for r in rows.values()) for p in args.planners}
+        print(f"| mean of {len(rows)} runs | " + " | ".join(f"{m:.1f}" for m in mean.values()) + " |")
+    print(json.dumps({"episodes": args.episodes, "extra": args.extra, "runs": rows}))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -929,10 +971,17 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=1500)
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per planner")
     p.add_argument("--extra", default="", help='flags added to every set, e.g. --extra "--n_c 4"')
+    p = sub.add_parser("planeval", help="trained runs' checkpoints evaluated with several planners on the same episodes")
+    p.add_argument("runs", nargs="+", help="run directories with checkpoint.pt and config.json")
+    p.add_argument("--planners", nargs="+", default=["smc", "policy"], choices=["smc", "cem", "mppi", "policy"])
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per planner")
+    p.add_argument("--extra", default="", help='flags for every evaluation, e.g. --extra "--smc_retnorm true"')
+    p.add_argument("--out", default="", help="also write one JSON file per run and planner into this folder")
+    p.add_argument("--tag", default="", help="appended to the JSON files' names, e.g. --tag=-retnorm")
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets, "probe": bench_probe,
-     "wmfit": bench_wmfit, "acfit": bench_acfit}[args.command](args)
+     "wmfit": bench_wmfit, "acfit": bench_acfit, "planeval": bench_planeval}[args.command](args)
 
 
 if __name__ == "__main__":

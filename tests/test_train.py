@@ -327,6 +327,29 @@ def test_acfit_trains_fresh_learners_on_the_runs_frozen_world_model(finished_run
 
 
 @pytest.mark.end_to_end
+def test_planeval_gives_what_train_eval_gives_and_leaves_the_run_alone(finished_run, tmp_path, capsys):
+    """bench.py planeval: each cell is the number `train.py --eval DIR --planner P` prints for the same
+    checkpoint (the same episodes and seed), its JSON file holds that evaluation's returns, and nothing in
+    the run's folder is written."""
+    import shutil
+    import bench
+    copy = tmp_path / "copy"                       # train.py --eval writes plots and eval.json: into a copy
+    shutil.copytree(finished_run, copy)
+    files = lambda d: {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in d.rglob("*")}
+    before = files(finished_run)
+    short = ["--eval_episodes", "1", "--episode_frames", "100"]
+    bench.main(["planeval", str(finished_run), "--planners", "smc", "policy", "--episodes", "1",
+                "--extra", "--episode_frames 100", "--out", str(tmp_path / "out"), "--tag=-short"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert files(finished_run) == before
+    for planner in ("smc", "policy"):
+        expected = train.main(["--eval", str(copy), "--planner", planner, *short])
+        assert out["runs"][str(finished_run)][planner] == expected["eval_return_mean"]
+        saved = json.loads((tmp_path / "out" / f"eval1-{finished_run.name}-{planner}-short.json").read_text())
+        assert saved["eval_returns"] == expected["eval_returns"]
+
+
+@pytest.mark.end_to_end
 def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, capsys):
     """bench.py probe on a trained FOCUS run: each actor-loss term's gradient on pi_phi1's logits. With
     Section 3.3's gradient paths (the run's default, --div_cst_prompt_grad both) L_div and L_cst pull on the
