@@ -19,9 +19,11 @@
                                   # then evaluated: is a run held back by its learner or by its data?
     python bench.py planeval runs/a runs/b --planners smc policy --episodes 20
                                   # trained runs' checkpoints acting with each planner on the same episodes
+    python bench.py smcrank runs/a --states 100
+                                  # SMC's particles executed in the real env: does log w rank them right?
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
-The models are untrained (except in probe, wmfit, acfit and planeval): the cost of a planning call or an update does not depend on the weights.
+The models are untrained (except in probe, wmfit, acfit, planeval and smcrank): the cost of a planning call or an update does not depend on the weights.
 """
 import argparse
 import dataclasses
@@ -914,6 +916,129 @@ def bench_planeval(args):
     print(json.dumps({"episodes": args.episodes, "extra": args.extra, "runs": rows}))
 
 
+# ----------------------------------------------------------------------------------------------
+# smcrank: do SMC's weights pick the particles that really do better? (results/sweep.md)
+# ----------------------------------------------------------------------------------------------
+
+class _ActionRecorder:
+    """Stands in for planner.sample_action and keeps what it returns: SMC samples one [N_p, D] action
+    per planning step, so particle n's L actions are calls[h][n] (SMC without --smc_resample keeps its
+    particles in place)."""
+
+    def __init__(self, sample):
+        self.sample, self.calls = sample, []
+
+    def __call__(self, *args, **kwargs):
+        action = self.sample(*args, **kwargs)
+        self.calls.append(action)
+        return action
+
+
+def _snapshot(env):
+    """A DMC env's whole episode state: all of MuJoCo's data (the solver's warm start too, so that the
+    episode goes on bit for bit as without the detour), the suite's step counter, the wrapper's counters."""
+    import mujoco
+    physics = env.dmc.physics
+    data = mujoco.MjData(physics.model.ptr)
+    mujoco.mj_copyData(data, physics.model.ptr, physics.data.ptr)
+    return data, env.dmc._step_count, env._frames, env._done, env._obs
+
+
+def _restore(env, snap):
+    import mujoco
+    data, env.dmc._step_count, env._frames, env._done, env._obs = snap
+    mujoco.mj_copyData(env.dmc.physics.data.ptr, env.dmc.physics.model.ptr, data)
+
+
+def _ranks(x):
+    return x.argsort().argsort().float()
+
+
+def bench_smcrank(args):
+    """Acts one evaluation episode per run with SMC (train.py --eval's env and generator seeds). At every
+    --every-th decision, each of the N_p particles' L imagined actions is executed open-loop in the real
+    environment from the same physics state (saved and restored, so that the episode goes on as it would
+    without this), the real observations are filtered through the world model (q(s | o), on a generator of
+    its own), and Eq. 6's log w is computed again from the real rewards and the critic's values at those
+    real posterior states. Per run: the rank correlation (Spearman) of imagined and real log w over the
+    particles, and what the draw gains in real log w: E_{n ~ softmax(log w)}[real_n] - mean_n real_n, in reward
+    units, beside what the best particle would gain (a perfect ranking) and the spread of the real log w."""
+    import planner as planner_module
+    from config import parse_args
+    from planner import smc_log_weights
+    from train import Acting, EVAL_SEED_OFFSET, env_options
+    print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
+          "imagined - real log w | ESS (median) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = {}
+    for run in args.runs:
+        _, wm, agent, _ = load_run(run)
+        cfg, _ = parse_args(["--eval", run, "--planner", "smc", *shlex.split(args.extra), "--device", "cpu"])
+        if cfg.smc_resample:
+            raise SystemExit("smcrank: --smc_resample moves particles between steps; run it without")
+        env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
+        acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device("cpu"))
+        generator, filter_gen = torch.Generator().manual_seed(cfg.seed + 2), torch.Generator().manual_seed(1)
+        recorder = _ActionRecorder(planner_module.sample_action)
+        corr, gain, best, spread, optimism, ess = [], [], [], [], [], []
+        obs, done, t, ret = env.reset(), False, 0, 0.0
+        acting.reset()
+        planner_module.sample_action = recorder
+        try:
+            while not done:
+                recorder.calls.clear()
+                action, info = acting(obs, generator)
+                if t % args.every == 0 and len(corr) < args.states:
+                    actions = torch.stack(recorder.calls)                      # [L, N_p, D]
+                    L, N = actions.shape[:2]
+                    snap, rewards, observations, ended = _snapshot(env), torch.zeros(L, N), [], False
+                    for n in range(N):                                        # each particle, open-loop
+                        _restore(env, snap)
+                        seen = []
+                        for h in range(L):
+                            o, r, d, _ = env.step(actions[h, n])
+                            rewards[h, n], ended = r, ended or (d and h < L - 1)
+                            seen.append(o)
+                            if d:
+                                seen += [o] * (L - 1 - h)
+                                break
+                        observations.append(torch.stack(seen))
+                    _restore(env, snap)
+                    if not ended:   # a rollout that hits the time limit has no L real steps: skip the state
+                        with torch.inference_mode():
+                            s = {k: v.expand(N, *v.shape[1:]) for k, v in acting.state.items()}
+                            values = [agent.value(wm.rssm.feat(s))]
+                            seen = torch.stack(observations, 1)               # [L, N_p, obs]
+                            for h in range(L):
+                                s, _ = wm.rssm.obs_step(s, actions[h], wm.embed(seen[h]),
+                                                        torch.zeros(N, dtype=torch.bool), filter_gen)
+                                values.append(agent.value(wm.rssm.feat(s)))
+                            real = smc_log_weights(rewards, torch.stack(values), cfg.gamma)   # [N_p]
+                        imagined = info["log_weights"]
+                        w = torch.softmax(imagined, 0)
+                        corr.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real)]))[0, 1].item())
+                        gain.append(((w * real).sum() - real.mean()).item())
+                        best.append((real.max() - real.mean()).item())
+                        spread.append(real.std().item())
+                        optimism.append((imagined - real).mean().item())
+                        ess.append(info["ess"].item())
+                obs, reward, done, _ = env.step(action)
+                ret, t = ret + reward, t + 1
+        finally:
+            planner_module.sample_action = recorder.sample
+            env.close()
+        if not corr:
+            raise SystemExit(f"smcrank: no state of {run}'s episode had {cfg.plan_horizon} steps left")
+        rows[run] = {"states": len(corr), "rank_corr_median": statistics.median(corr), "gain_draw": statistics.fmean(gain),
+                     "gain_best": statistics.fmean(best), "real_std": statistics.fmean(spread),
+                     "imagined_minus_real": statistics.fmean(optimism), "ess_median": statistics.median(ess),
+                     "episode_return": ret}
+        r = rows[run]
+        print(f"| {run} | {r['states']} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} | {r['gain_best']:.2f} | "
+              f"{r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} |", flush=True)
+    print(json.dumps({"every": args.every, "extra": args.extra, "runs": rows}))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -978,10 +1103,16 @@ def main(argv=None):
     p.add_argument("--extra", default="", help='flags for every evaluation, e.g. --extra "--smc_retnorm true"')
     p.add_argument("--out", default="", help="also write one JSON file per run and planner into this folder")
     p.add_argument("--tag", default="", help="appended to the JSON files' names, e.g. --tag=-retnorm")
+    p = sub.add_parser("smcrank", help="do SMC's weights rank its particles by what they really get? (real rollouts)")
+    p.add_argument("runs", nargs="+", help="run directories with checkpoint.pt and config.json")
+    p.add_argument("--states", type=int, default=100, help="real states per run (from one evaluation episode)")
+    p.add_argument("--every", type=int, default=4, help="one state every this many decisions")
+    p.add_argument("--extra", default="", help='flags for the planner, e.g. --extra "--smc_temp 2"')
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets, "probe": bench_probe,
-     "wmfit": bench_wmfit, "acfit": bench_acfit, "planeval": bench_planeval}[args.command](args)
+     "wmfit": bench_wmfit, "acfit": bench_acfit, "planeval": bench_planeval,
+     "smcrank": bench_smcrank}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """bench.py learn and sweep --collect_only: the results tables are computed from finished runs only;
 bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible;
-bench.py throughput: its FLOP count of an update; bench.py targets: the headline table from run logs."""
+bench.py throughput: its FLOP count of an update; bench.py targets: the headline table from run logs;
+bench.py smcrank: the detour into the real env leaves the episode as it was, and the recorded actions are SMC's."""
 
 import json
 import math
@@ -223,3 +224,49 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
             assert getattr(cfg, field) == want, (path.name, field, getattr(cfg, field), want)
         checked += 1
     assert checked >= 100, checked             # the logs are there: a wrong path must not pass
+
+
+def test_smcrank_detour_restores_the_episode_bit_for_bit():
+    """smcrank's snapshot / restore: after a detour of other actions, the same action from the restored
+    state gives the same observation, reward and time-limit count as it did before the detour."""
+    import envs
+    import torch
+    env = envs.make_env("walker_stand", seed=3)
+    env.reset()
+    for _ in range(5):
+        env.step(torch.full((env.action_dim,), 0.3))
+    snap = bench._snapshot(env)
+    action = torch.linspace(-1, 1, env.action_dim)
+    first = [env.step(action)[:2] for _ in range(3)]
+    bench._restore(env, snap)
+    for _ in range(4):
+        env.step(-action)                                   # the detour
+    bench._restore(env, snap)
+    again = [env.step(action)[:2] for _ in range(3)]
+    for (o1, r1), (o2, r2) in zip(first, again):
+        assert torch.equal(o1, o2) and r1 == r2
+    assert env._frames == 16 and env.dmc._step_count == 16
+    env.close()
+
+
+def test_smcrank_records_every_particles_actions():
+    """The recorder stands in for planner.sample_action: SMC calls it once per planning step with all N_p
+    particles, and the action it returns is the first recorded action of the particle it names."""
+    import envs
+    import planner
+    import torch
+    from train import build
+    cfg = config.Config(task="cartpole_balance", n_p=6, plan_horizon=3)   # the tiny preset, fewer particles
+    env = envs.make_env(cfg.task)
+    torch.manual_seed(0)
+    wm, agent, _ = build(cfg, env)
+    env.close()
+    recorder = bench._ActionRecorder(planner.sample_action)
+    planner.sample_action = recorder
+    try:
+        state = wm.rssm.initial(1)
+        action, info = planner.SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))
+    finally:
+        planner.sample_action = recorder.sample
+    assert len(recorder.calls) == 3 and all(a.shape == (6, env.action_dim) for a in recorder.calls)
+    assert torch.equal(action, recorder.calls[0][info["index"]])

@@ -350,6 +350,22 @@ def test_planeval_gives_what_train_eval_gives_and_leaves_the_run_alone(finished_
 
 
 @pytest.mark.end_to_end
+def test_smcrank_acts_the_episode_train_eval_acts(finished_run, tmp_path, capsys):
+    """bench.py smcrank: its detours into the real env leave the episode as `train.py --eval` acts it
+    (the same return to the last bit), and it reports a rank correlation and gains for every state it used."""
+    import shutil
+    import bench
+    copy = tmp_path / "copy"
+    shutil.copytree(finished_run, copy)
+    bench.main(["smcrank", str(finished_run), "--states", "5", "--every", "3", "--extra", "--episode_frames 100"])
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"][str(finished_run)]
+    expected = train.main(["--eval", str(copy), "--eval_episodes", "1", "--episode_frames", "100"])
+    assert row["episode_return"] == expected["eval_returns"][0]
+    assert row["states"] == 5 and -1.0 <= row["rank_corr_median"] <= 1.0
+    assert row["gain_best"] >= row["gain_draw"] and row["gain_best"] > 0 and row["ess_median"] >= 1.0
+
+
+@pytest.mark.end_to_end
 def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, capsys):
     """bench.py probe on a trained FOCUS run: each actor-loss term's gradient on pi_phi1's logits. With
     Section 3.3's gradient paths (the run's default, --div_cst_prompt_grad both) L_div and L_cst pull on the
