@@ -962,14 +962,16 @@ def bench_smcrank(args):
     its own), and Eq. 6's log w is computed again from the real rewards and the critic's values at those
     real posterior states. Per run: the rank correlation (Spearman) of imagined and real log w over the
     particles, and what the draw gains in real log w: E_{n ~ softmax(log w)}[real_n] - mean_n real_n, in reward
-    units, beside what the best particle would gain (a perfect ranking) and the spread of the real log w."""
+    units, beside what the best particle would gain (a perfect ranking) and the spread of the real log w; the
+    same for the real first step's advantage r_0 + gamma v(s_1) - v(s_0) alone (the action that is executed,
+    before the open-loop actions drift from the states they were sampled for)."""
     import planner as planner_module
     from config import parse_args
     from planner import smc_log_weights
     from train import Acting, EVAL_SEED_OFFSET, env_options
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
-          "imagined - real log w | ESS (median) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+          "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = {}
     for run in args.runs:
         _, wm, agent, _ = load_run(run)
@@ -980,7 +982,7 @@ def bench_smcrank(args):
         acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device("cpu"))
         generator, filter_gen = torch.Generator().manual_seed(cfg.seed + 2), torch.Generator().manual_seed(1)
         recorder = _ActionRecorder(planner_module.sample_action)
-        corr, gain, best, spread, optimism, ess = [], [], [], [], [], []
+        corr, gain, best, spread, optimism, ess, corr1, gain1, spread1 = [], [], [], [], [], [], [], [], []
         obs, done, t, ret = env.reset(), False, 0, 0.0
         acting.reset()
         planner_module.sample_action = recorder
@@ -1013,7 +1015,10 @@ def bench_smcrank(args):
                                 s, _ = wm.rssm.obs_step(s, actions[h], wm.embed(seen[h]),
                                                         torch.zeros(N, dtype=torch.bool), filter_gen)
                                 values.append(agent.value(wm.rssm.feat(s)))
-                            real = smc_log_weights(rewards, torch.stack(values), cfg.gamma)   # [N_p]
+                            values = torch.stack(values)                          # [L+1, N_p]
+                            real = smc_log_weights(rewards, values, cfg.gamma)    # [N_p]
+                            # the first step alone: the one action that is executed, before open-loop drift
+                            real_first = smc_log_weights(rewards[:1], values[:2], cfg.gamma)
                         imagined = info["log_weights"]
                         w = torch.softmax(imagined, 0)
                         corr.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real)]))[0, 1].item())
@@ -1022,6 +1027,9 @@ def bench_smcrank(args):
                         spread.append(real.std().item())
                         optimism.append((imagined - real).mean().item())
                         ess.append(info["ess"].item())
+                        corr1.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real_first)]))[0, 1].item())
+                        gain1.append(((w * real_first).sum() - real_first.mean()).item())
+                        spread1.append(real_first.std().item())
                 obs, reward, done, _ = env.step(action)
                 ret, t = ret + reward, t + 1
         finally:
@@ -1032,10 +1040,12 @@ def bench_smcrank(args):
         rows[run] = {"states": len(corr), "rank_corr_median": statistics.median(corr), "gain_draw": statistics.fmean(gain),
                      "gain_best": statistics.fmean(best), "real_std": statistics.fmean(spread),
                      "imagined_minus_real": statistics.fmean(optimism), "ess_median": statistics.median(ess),
-                     "episode_return": ret}
+                     "rank_corr_first_median": statistics.median(corr1), "gain_draw_first": statistics.fmean(gain1),
+                     "real_first_std": statistics.fmean(spread1), "episode_return": ret}
         r = rows[run]
         print(f"| {run} | {r['states']} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} | {r['gain_best']:.2f} | "
-              f"{r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} |", flush=True)
+              f"{r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} | "
+              f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} |", flush=True)
     print(json.dumps({"every": args.every, "extra": args.extra, "runs": rows}))
 
 
