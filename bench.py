@@ -1038,12 +1038,13 @@ def bench_smcrank(args):
         if not corr:
             raise SystemExit(f"smcrank: no state of {run}'s episode had {cfg.plan_horizon} steps left")
         rows[run] = {"states": len(corr), "rank_corr_median": statistics.median(corr), "gain_draw": statistics.fmean(gain),
+                     "gain_draw_sem": statistics.stdev(gain) / math.sqrt(len(gain)) if len(gain) > 1 else float("nan"),
                      "gain_best": statistics.fmean(best), "real_std": statistics.fmean(spread),
                      "imagined_minus_real": statistics.fmean(optimism), "ess_median": statistics.median(ess),
                      "rank_corr_first_median": statistics.median(corr1), "gain_draw_first": statistics.fmean(gain1),
                      "real_first_std": statistics.fmean(spread1), "episode_return": ret}
         r = rows[run]
-        print(f"| {run} | {r['states']} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} | {r['gain_best']:.2f} | "
+        print(f"| {run} | {r['states']} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} +- {r['gain_draw_sem']:.2f} | {r['gain_best']:.2f} | "
               f"{r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} | "
               f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} |", flush=True)
     print(json.dumps({"every": args.every, "extra": args.extra, "runs": rows}))

@@ -182,6 +182,7 @@ class Config:
     smc_retnorm: bool = field(default=False, metadata={"help": "SMC: scale = the actor's return scale S (else 1, Eq. 6 as printed)"})
     smc_loglik: bool = field(default=False, metadata={"help": "add the policy log-likelihood to the SMC weights"})
     smc_resample: bool = field(default=False, metadata={"help": "resample SMC particles at every planning step"})
+    smc_shared_noise: bool = field(default=False, metadata={"help": "SMC: the N_p particles share the latent's sampling noise at each step (common random numbers)"})
     cem_iters: int = field(default=6, metadata={"help": "CEM refit iterations"})
     cem_samples: int = field(default=512, metadata={"help": "CEM action sequences per iteration"})
     cem_elites: int = field(default=64, metadata={"help": "CEM elites used to refit the Gaussian"})

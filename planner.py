@@ -18,6 +18,7 @@ import math
 import torch
 
 from focus import sample_action
+from world_model import gumbel_noise
 
 
 def smc_log_weights(rewards, values, gamma):  # Eq. 6
@@ -70,7 +71,8 @@ class SMCPlanner:
         The temperature is cfg.smc_temp, times the return scale S when cfg.smc_retnorm (both NOTEs).
         Options: cfg.smc_loglik adds log pi_phi2(a | s, u) to log w each step; cfg.smc_resample
         resamples the particles (with their prompts and first actions) after every step but the last
-        and resets log w. The solution defines `log_w` [N_p], `n` (the drawn particle), `root` [N_p]
+        and resets log w; cfg.smc_shared_noise gives all particles one Gumbel noise draw [G, K] for
+        their latents at each step. The solution defines `log_w` [N_p], `n` (the drawn particle), `root` [N_p]
         (which particle's first action each one carries), `u_units` and `probs` (None without prompts):
         the info below reads them. All randomness from `generator`.
         """
@@ -89,7 +91,9 @@ class SMCPlanner:
             a = sample_action(mean, std, generator)                 # [N_p, D]
             if first_action is None:
                 first_action = a
-            s = wm.rssm.imagine_step(s, a, generator)               # line 27: s' ~ p(s' | s, a)
+            # option: the particles share the latent's sampling noise (common random numbers, a NOTE below)
+            noise = gumbel_noise(feat.new_empty(wm.rssm.groups, wm.rssm.classes), generator) if cfg.smc_shared_noise else None
+            s = wm.rssm.imagine_step(s, a, generator, noise=noise)  # line 27: s' ~ p(s' | s, a)
             feat = wm.rssm.feat(s)
             reward, next_value = wm.reward.mean(feat), agent.value(feat)
             # lines 28-29: log w += A = r + gamma v(s') - v(s): Eq. 6 over a horizon of one step
@@ -105,6 +109,14 @@ class SMCPlanner:
                 feat, value, root = feat[idx], value[idx], root[idx]
                 u = None if u is None else u[idx]
                 log_w = torch.zeros_like(log_w)
+        # NOTE (not in the paper): --smc_shared_noise gives all particles one draw of the latent's noise per
+        # step (common random numbers, as --shared_noise does for line 14's candidates), so that log w could
+        # rank the particles' actions rather than the luck of their imagined draws. On three walker_stand
+        # checkpoints (`bench.py smcrank`: each particle's actions executed in the real env, 100 states) it
+        # moved the rank correlation of log w with the particles' real log w from 0.10 / -0.05 / 0.21 to
+        # 0.14 / 0.01 / 0.20 and the draw's real gain from -0.25 / -0.25 / 0.07 to 0.26 / 0.04 / 0.21 (a perfect
+        # ranking: 1.6-5.1): the dynamics' noise is not what keeps SMC from ranking its particles, so the
+        # default stays Eq. 6's own draw per particle.
         # NOTE (not in the paper): Eq. 6 weighs by exp(A) in raw reward units, so how greedy the draw
         # is depends on the task's reward scale. `--smc_temp` and `--smc_retnorm` divide the log-weights
         # by a temperature and by the actor's return scale S (DreamerV3's return normalisation);

@@ -324,7 +324,7 @@ class RSSM(nn.Module):
         return self.core(x, state["deter"])
         # END ASSIGNMENT rssm_step
 
-    def imagine_step(self, state, action, generator=None, shared_noise=False, sample=None):
+    def imagine_step(self, state, action, generator=None, shared_noise=False, sample=None, noise=None):
         """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...];
         with action [N_c, N, A], N_c next states of each state: [N_c, N, ...].
 
@@ -334,6 +334,8 @@ class RSSM(nn.Module):
         sample: a one-hot z_t already drawn for these inputs (by an earlier call without gradient,
         focus.Focus.imagine): it is used instead of a new draw, with this call's straight-through
         gradient, straight_through(sample, logprobs); nothing is drawn from the generator.
+        noise: the Gumbel noise of z_t, broadcast against the logits [..., G, K] (SMC's particles, which
+        share one [G, K] draw with --smc_shared_noise); drawn here when None.
 
             h_t = self._deter_step(state, action)
             logprobs = self._dist(prior_net(h_t))              [..., G, K]   (p(z_t | h_t), unimix)
@@ -347,7 +349,8 @@ class RSSM(nn.Module):
         logits = self._dist(self.prior_net(deter))
         if sample is not None:
             return {"deter": deter, "stoch": straight_through(sample, logits), "logprobs": logits}
-        noise = gumbel_noise(logits[0], generator) if shared_noise and action.dim() > 2 else None
+        if noise is None and shared_noise and action.dim() > 2:
+            noise = gumbel_noise(logits[0], generator)
         return {"deter": deter, "stoch": self._sample(logits, generator, noise), "logprobs": logits}
         # END ASSIGNMENT rssm_step
 

@@ -51,7 +51,7 @@ class FakeRSSM:
     def feat(self, state):
         return state["deter"]
 
-    def imagine_step(self, state, action, generator=None):
+    def imagine_step(self, state, action, generator=None, noise=None):   # noise: no latent to draw here
         self.actions.append(action.clone())
         return {"deter": torch.cat([action, state["deter"][..., -1:] + 1.0], -1)}
 
@@ -434,6 +434,20 @@ def test_smc_real_models_preference_off():
     action, info = SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))
     assert action.shape == (ACTION_DIM,) and action.abs().max() <= 1.0
     assert "prompt" not in info and info["log_weights"].shape == (cfg.n_p,)
+
+
+@pytest.mark.smc_planning
+def test_smc_shared_noise_particles_differ_only_through_their_actions(monkeypatch):
+    """--smc_shared_noise: with the flat actor acting by its mean (every particle takes the same actions
+    from the same state), particles that share the latent's noise follow the same imagined path and get
+    the same log w; with a draw each (Eq. 6 as printed), the same actions give different weights."""
+    monkeypatch.setattr(planner, "sample_action", lambda mean, std, generator=None, *rest: mean)
+    weights = {}
+    for shared in (False, True):
+        cfg, wm, agent, state = real_models(preference="off", smc_shared_noise=shared)
+        weights[shared] = SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))[1]["log_weights"]
+    assert torch.allclose(weights[True], weights[True][0].expand_as(weights[True]))
+    assert weights[False].std() > 1e-3
 
 
 @pytest.mark.parametrize("name,cls", [("cem", CEMPlanner), ("mppi", MPPIPlanner), ("policy", PolicyPlanner)])
