@@ -38,7 +38,7 @@ import torch
 
 import envs
 from focus import Focus
-from planner import make_planner
+from planner import make_planner, smc_log_weights
 from config import PRESETS, Config
 from replay import Replay
 from train import EVAL_SEED_OFFSET, update
@@ -954,6 +954,38 @@ def _ranks(x):
     return x.argsort().argsort().float()
 
 
+def _real_log_w(env, state, actions, wm, agent, gamma, generator):
+    """Eq. 6's log w of each particle from the real env: its L actions [L, N_p, D] executed open-loop from
+    the env's current state (restored after each particle and at the end), the real observations filtered
+    from the real posterior `state` [1, ...]: log w over all L steps and over the first alone, [N_p] each;
+    None when a rollout reaches the end of the episode before L steps."""
+    L, N = actions.shape[:2]
+    snap, rewards, observations = _snapshot(env), torch.zeros(L, N), []
+    try:
+        for n in range(N):
+            _restore(env, snap)
+            seen = []
+            for h in range(L):
+                o, rewards[h, n], done, _ = env.step(actions[h, n])
+                seen.append(o)
+                if done and h < L - 1:
+                    return None
+            observations.append(torch.stack(seen))
+    finally:
+        _restore(env, snap)
+    with torch.inference_mode():
+        s = {k: v.expand(N, *v.shape[1:]) for k, v in state.items()}
+        values = [agent.value(wm.rssm.feat(s))]
+        seen = torch.stack(observations, 1)                                   # [L, N_p, obs]
+        for h in range(L):
+            s, _ = wm.rssm.obs_step(s, actions[h], wm.embed(seen[h]), torch.zeros(N, dtype=torch.bool), generator)
+            values.append(agent.value(wm.rssm.feat(s)))
+        values = torch.stack(values)                                          # [L+1, N_p]
+    # the first step alone is the one action that is executed, before open-loop actions drift from the
+    # states they were sampled for
+    return smc_log_weights(rewards, values, gamma), smc_log_weights(rewards[:1], values[:2], gamma)
+
+
 def bench_smcrank(args):
     """Acts one evaluation episode per run with SMC (train.py --eval's env and generator seeds). At every
     --every-th decision, each of the N_p particles' L imagined actions is executed open-loop in the real
@@ -962,12 +994,12 @@ def bench_smcrank(args):
     its own), and Eq. 6's log w is computed again from the real rewards and the critic's values at those
     real posterior states. Per run: the rank correlation (Spearman) of imagined and real log w over the
     particles, and what the draw gains in real log w: E_{n ~ softmax(log w)}[real_n] - mean_n real_n, in reward
-    units, beside what the best particle would gain (a perfect ranking) and the spread of the real log w; the
+    units, beside what the best particle would gain (a perfect ranking), the spread of the real log w and how
+    much higher the imagined log w are (with --smc_loglik they hold the policy's log-likelihood too); the
     same for the real first step's advantage r_0 + gamma v(s_1) - v(s_0) alone (the action that is executed,
     before the open-loop actions drift from the states they were sampled for)."""
     import planner as planner_module
     from config import parse_args
-    from planner import smc_log_weights
     from train import Acting, EVAL_SEED_OFFSET, env_options
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
           "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std |")
@@ -991,41 +1023,18 @@ def bench_smcrank(args):
                 recorder.calls.clear()
                 action, info = acting(obs, generator)
                 if t % args.every == 0 and len(corr) < args.states:
-                    actions = torch.stack(recorder.calls)                      # [L, N_p, D]
-                    L, N = actions.shape[:2]
-                    snap, rewards, observations, ended = _snapshot(env), torch.zeros(L, N), [], False
-                    for n in range(N):                                        # each particle, open-loop
-                        _restore(env, snap)
-                        seen = []
-                        for h in range(L):
-                            o, r, d, _ = env.step(actions[h, n])
-                            rewards[h, n], ended = r, ended or (d and h < L - 1)
-                            seen.append(o)
-                            if d:
-                                seen += [o] * (L - 1 - h)
-                                break
-                        observations.append(torch.stack(seen))
-                    _restore(env, snap)
-                    if not ended:   # a rollout that hits the time limit has no L real steps: skip the state
-                        with torch.inference_mode():
-                            s = {k: v.expand(N, *v.shape[1:]) for k, v in acting.state.items()}
-                            values = [agent.value(wm.rssm.feat(s))]
-                            seen = torch.stack(observations, 1)               # [L, N_p, obs]
-                            for h in range(L):
-                                s, _ = wm.rssm.obs_step(s, actions[h], wm.embed(seen[h]),
-                                                        torch.zeros(N, dtype=torch.bool), filter_gen)
-                                values.append(agent.value(wm.rssm.feat(s)))
-                            values = torch.stack(values)                          # [L+1, N_p]
-                            real = smc_log_weights(rewards, values, cfg.gamma)    # [N_p]
-                            # the first step alone: the one action that is executed, before open-loop drift
-                            real_first = smc_log_weights(rewards[:1], values[:2], cfg.gamma)
+                    real_both = _real_log_w(env, acting.state, torch.stack(recorder.calls), wm, agent, cfg.gamma, filter_gen)
+                    if real_both is not None:   # None: a rollout hit the time limit, fewer than L real steps
+                        real, real_first = real_both
                         imagined = info["log_weights"]
                         w = torch.softmax(imagined, 0)
                         corr.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real)]))[0, 1].item())
                         gain.append(((w * real).sum() - real.mean()).item())
                         best.append((real.max() - real.mean()).item())
                         spread.append(real.std().item())
-                        optimism.append((imagined - real).mean().item())
+                        # in reward units: the planner's log w times the divisor it applied (--smc_temp, --smc_retnorm)
+                        divisor = cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0)
+                        optimism.append((imagined * divisor - real).mean().item())
                         ess.append(info["ess"].item())
                         corr1.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real_first)]))[0, 1].item())
                         gain1.append(((w * real_first).sum() - real_first.mean()).item())
