@@ -883,7 +883,7 @@ def bench_acfit(args):
 def bench_planeval(args):
     """Evaluate trained runs' checkpoints with each planner of --planners on the same episodes: the
     evaluation env seeds and generator seed of `python train.py --eval DIR`, so each cell is the number
-    that command prints with --planner P (and --extra). Nothing is written into the runs. This separates
+    that command prints with --planner P (and --extra) on CPU. Nothing is written into the runs. This separates
     what planning does at acting time from what it did to the run through the data it collected.
     One JSON file per (run, planner) under --out when given, named eval{N}-{run}-{planner}{--tag}.json."""
     from pathlib import Path
@@ -897,15 +897,15 @@ def bench_planeval(args):
     print("| --- |" + " --- |" * len(args.planners))
     rows = {}
     for run in args.runs:
-        _, wm, agent, _ = load_run(run)   # sizes and weights from the run; the planner flags from the line below
         cells = {}
         for planner in args.planners:
             cfg, _ = parse_args(["--eval", run, "--planner", planner, "--eval_episodes", str(args.episodes),
                                  *shlex.split(args.extra), "--device", "cpu"])
+            wm, agent = _load_for_eval(cfg, run)
             result = run_eval(cfg, wm, agent, torch.Generator().manual_seed(cfg.seed + 2))   # train.py --eval's seed
             cells[planner] = result
             if out_dir:
-                name = f"eval{args.episodes}-{Path(run).name}-{planner}{args.tag}.json"
+                name = f"eval{cfg.eval_episodes}-{Path(run).name}-{planner}{args.tag}.json"
                 (out_dir / name).write_text(json.dumps(result, indent=2) + "\n")
         rows[run] = {p: c["eval_return_mean"] for p, c in cells.items()}
         print(f"| {run} | " + " | ".join(f"{c['eval_return_mean']:.1f} +- {c['eval_return_std']:.1f}"
@@ -936,22 +936,41 @@ class _ActionRecorder:
 
 def _snapshot(env):
     """A DMC env's whole episode state: all of MuJoCo's data (the solver's warm start too, so that the
-    episode goes on bit for bit as without the detour), the suite's step counter, the wrapper's counters."""
+    episode goes on bit for bit as without the detour), the suite's step counter and its flag "the
+    episode ended, reset on the next step", the task's random state, the wrapper's counters."""
     import mujoco
     physics = env.dmc.physics
     data = mujoco.MjData(physics.model.ptr)
     mujoco.mj_copyData(data, physics.model.ptr, physics.data.ptr)
-    return data, env.dmc._step_count, env._frames, env._done, env._obs
+    return (data, env.dmc._step_count, env.dmc._reset_next_step, env.dmc.task.random.get_state(),
+            env._frames, env._done, env._obs)
 
 
 def _restore(env, snap):
+    """Put a DMC env back where `_snapshot` found it."""
     import mujoco
-    data, env.dmc._step_count, env._frames, env._done, env._obs = snap
+    data, env.dmc._step_count, env.dmc._reset_next_step, random_state, env._frames, env._done, env._obs = snap
+    env.dmc.task.random.set_state(random_state)
     mujoco.mj_copyData(env.dmc.physics.data.ptr, env.dmc.physics.model.ptr, data)
 
 
 def _ranks(x):
+    """Ranks 0 .. N-1 of x [N] (ties broken by position): their correlation is Spearman's, without tie correction."""
     return x.argsort().argsort().float()
+
+
+def _load_for_eval(cfg, run):
+    """The world model and agent of a run's checkpoint, built for `cfg` as `train.py --eval DIR` builds them."""
+    from train import build, env_options, load_checkpoint
+    env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
+    wm, agent, _ = build(cfg, env)
+    env.close()
+    try:
+        load_checkpoint(f"{run}/checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
+                        {"cpu": torch.Generator(), "model": torch.Generator()})
+    except (FileNotFoundError, RuntimeError) as e:
+        raise SystemExit(f"error: {e}")
+    return wm, agent
 
 
 def _real_log_w(env, state, actions, wm, agent, gamma, generator):
@@ -966,8 +985,9 @@ def _real_log_w(env, state, actions, wm, agent, gamma, generator):
             _restore(env, snap)
             seen = []
             for h in range(L):
-                o, rewards[h, n], done, _ = env.step(actions[h, n])
-                seen.append(o)
+                obs, reward, done, _ = env.step(actions[h, n])
+                rewards[h, n] = reward
+                seen.append(obs)
                 if done and h < L - 1:
                     return None
             observations.append(torch.stack(seen))
@@ -987,34 +1007,41 @@ def _real_log_w(env, state, actions, wm, agent, gamma, generator):
 
 
 def bench_smcrank(args):
-    """Acts one evaluation episode per run with SMC (train.py --eval's env and generator seeds). At every
-    --every-th decision, each of the N_p particles' L imagined actions is executed open-loop in the real
-    environment from the same physics state (saved and restored, so that the episode goes on as it would
-    without this), the real observations are filtered through the world model (q(s | o), on a generator of
-    its own), and Eq. 6's log w is computed again from the real rewards and the critic's values at those
-    real posterior states. Per run: the rank correlation (Spearman) of imagined and real log w over the
-    particles, and what the draw gains in real log w: E_{n ~ softmax(log w)}[real_n] - mean_n real_n, in reward
-    units, beside what the best particle would gain (a perfect ranking), the spread of the real log w and how
-    much higher the imagined log w are (with --smc_loglik they hold the policy's log-likelihood too); the
+    """Do SMC's weights pick the particles that really do better? One evaluation episode per run, acted with
+    SMC (train.py --eval's env and generator seeds; on CPU). At every --every-th decision, each of the N_p
+    particles' L imagined actions is executed open-loop in the real environment from the same state (saved
+    and restored, so that the episode goes on bit for bit as without the detour), the real observations are
+    filtered through the world model (q(s | o), on a generator of its own), and Eq. 6's log w is computed
+    again from the real rewards and the critic's values at those real posterior states.
+
+    Per run: the rank correlation (Spearman) of the imagined and the real log w over the particles; what the
+    draw gains in real log w, E_{n ~ softmax(log w)}[real_n] - mean_n real_n, in reward units (0: no better
+    than a particle drawn uniformly, which is what the policy alone would act), with its standard error over
+    the states; what the best particle would gain (a perfect ranking); the spread of the real log w; how much
+    higher the imagined log w are (with --smc_loglik they hold the policy's log-likelihood too); and the
     same for the real first step's advantage r_0 + gamma v(s_1) - v(s_0) alone (the action that is executed,
     before the open-loop actions drift from the states they were sampled for)."""
     import planner as planner_module
     from config import parse_args
-    from train import Acting, EVAL_SEED_OFFSET, env_options
+    from train import Acting, env_options
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
           "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = {}
     for run in args.runs:
-        _, wm, agent, _ = load_run(run)
         cfg, _ = parse_args(["--eval", run, "--planner", "smc", *shlex.split(args.extra), "--device", "cpu"])
         if cfg.smc_resample:
             raise SystemExit("smcrank: --smc_resample moves particles between steps; run it without")
+        wm, agent = _load_for_eval(cfg, run)
         env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
+        if not hasattr(env, "dmc"):
+            raise SystemExit(f"smcrank: DeepMind Control tasks only (it saves and restores their MuJoCo state); got {cfg.task}")
         acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device("cpu"))
         generator, filter_gen = torch.Generator().manual_seed(cfg.seed + 2), torch.Generator().manual_seed(1)
         recorder = _ActionRecorder(planner_module.sample_action)
-        corr, gain, best, spread, optimism, ess, corr1, gain1, spread1 = [], [], [], [], [], [], [], [], []
+        # in reward units: the planner's log w times the divisor it applied (--smc_temp, --smc_retnorm)
+        divisor = lambda: cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0)
+        m = {k: [] for k in ("corr", "gain", "best", "std", "optimism", "ess", "corr_first", "gain_first", "std_first")}
         obs, done, t, ret = env.reset(), False, 0, 0.0
         acting.reset()
         planner_module.sample_action = recorder
@@ -1022,39 +1049,39 @@ def bench_smcrank(args):
             while not done:
                 recorder.calls.clear()
                 action, info = acting(obs, generator)
-                if t % args.every == 0 and len(corr) < args.states:
-                    real_both = _real_log_w(env, acting.state, torch.stack(recorder.calls), wm, agent, cfg.gamma, filter_gen)
-                    if real_both is not None:   # None: a rollout hit the time limit, fewer than L real steps
-                        real, real_first = real_both
+                if t % args.every == 0 and len(m["corr"]) < args.states:
+                    real_log_w = _real_log_w(env, acting.state, torch.stack(recorder.calls), wm, agent, cfg.gamma, filter_gen)
+                    if real_log_w is not None:   # None: a rollout reached the end of the episode within L steps
+                        real, real_first = real_log_w
                         imagined = info["log_weights"]
-                        w = torch.softmax(imagined, 0)
-                        corr.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real)]))[0, 1].item())
-                        gain.append(((w * real).sum() - real.mean()).item())
-                        best.append((real.max() - real.mean()).item())
-                        spread.append(real.std().item())
-                        # in reward units: the planner's log w times the divisor it applied (--smc_temp, --smc_retnorm)
-                        divisor = cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0)
-                        optimism.append((imagined * divisor - real).mean().item())
-                        ess.append(info["ess"].item())
-                        corr1.append(torch.corrcoef(torch.stack([_ranks(imagined), _ranks(real_first)]))[0, 1].item())
-                        gain1.append(((w * real_first).sum() - real_first.mean()).item())
-                        spread1.append(real_first.std().item())
+                        w = torch.softmax(imagined, 0)                         # the draw's probabilities
+                        spearman = lambda x: torch.corrcoef(torch.stack([_ranks(imagined), _ranks(x)]))[0, 1].item()
+                        m["corr"].append(spearman(real))
+                        m["gain"].append(((w * real).sum() - real.mean()).item())
+                        m["best"].append((real.max() - real.mean()).item())
+                        m["std"].append(real.std().item())
+                        m["optimism"].append((imagined * divisor() - real).mean().item())
+                        m["ess"].append(info["ess"].item())
+                        m["corr_first"].append(spearman(real_first))
+                        m["gain_first"].append(((w * real_first).sum() - real_first.mean()).item())
+                        m["std_first"].append(real_first.std().item())
                 obs, reward, done, _ = env.step(action)
                 ret, t = ret + reward, t + 1
         finally:
             planner_module.sample_action = recorder.sample
             env.close()
-        if not corr:
+        if not m["corr"]:
             raise SystemExit(f"smcrank: no state of {run}'s episode had {cfg.plan_horizon} steps left")
-        rows[run] = {"states": len(corr), "rank_corr_median": statistics.median(corr), "gain_draw": statistics.fmean(gain),
-                     "gain_draw_sem": statistics.stdev(gain) / math.sqrt(len(gain)) if len(gain) > 1 else float("nan"),
-                     "gain_best": statistics.fmean(best), "real_std": statistics.fmean(spread),
-                     "imagined_minus_real": statistics.fmean(optimism), "ess_median": statistics.median(ess),
-                     "rank_corr_first_median": statistics.median(corr1), "gain_draw_first": statistics.fmean(gain1),
-                     "real_first_std": statistics.fmean(spread1), "episode_return": ret}
-        r = rows[run]
-        print(f"| {run} | {r['states']} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} +- {r['gain_draw_sem']:.2f} | {r['gain_best']:.2f} | "
-              f"{r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} | "
+        n = len(m["corr"])
+        r = rows[run] = {
+            "states": n, "rank_corr_median": statistics.median(m["corr"]), "gain_draw": statistics.fmean(m["gain"]),
+            "gain_draw_sem": statistics.stdev(m["gain"]) / math.sqrt(n) if n > 1 else float("nan"),
+            "gain_best": statistics.fmean(m["best"]), "real_std": statistics.fmean(m["std"]),
+            "imagined_minus_real": statistics.fmean(m["optimism"]), "ess_median": statistics.median(m["ess"]),
+            "rank_corr_first_median": statistics.median(m["corr_first"]), "gain_draw_first": statistics.fmean(m["gain_first"]),
+            "real_first_std": statistics.fmean(m["std_first"]), "episode_return": ret}
+        print(f"| {run} | {n} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} +- {r['gain_draw_sem']:.2f} | "
+              f"{r['gain_best']:.2f} | {r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} | "
               f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} |", flush=True)
     print(json.dumps({"every": args.every, "extra": args.extra, "runs": rows}))
 

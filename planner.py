@@ -92,7 +92,9 @@ class SMCPlanner:
             if first_action is None:
                 first_action = a
             # option: the particles share the latent's sampling noise (common random numbers, a NOTE below)
-            noise = gumbel_noise(feat.new_empty(wm.rssm.groups, wm.rssm.classes), generator) if cfg.smc_shared_noise else None
+            noise = None
+            if cfg.smc_shared_noise:                                # one [G, K] draw for all N_p particles
+                noise = gumbel_noise(feat.new_empty(wm.rssm.groups, wm.rssm.classes), generator)
             s = wm.rssm.imagine_step(s, a, generator, noise=noise)  # line 27: s' ~ p(s' | s, a)
             feat = wm.rssm.feat(s)
             reward, next_value = wm.reward.mean(feat), agent.value(feat)

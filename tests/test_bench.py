@@ -249,6 +249,28 @@ def test_smcrank_detour_restores_the_episode_bit_for_bit():
     env.close()
 
 
+def test_smcrank_detour_past_the_time_limit_is_undone():
+    """A detour that runs into the episode's time limit (dm_control then resets on its next step) is undone
+    too: from the restored state the episode goes on and ends where it would have."""
+    import envs
+    import torch
+    env = envs.make_env("cartpole_balance", seed=0, max_frames=0)
+    env.reset()
+    zero = torch.zeros(env.action_dim)
+    for _ in range(496):                                   # 992 of the 1000 control steps
+        env.step(zero)
+    snap = bench._snapshot(env)
+    steps = 0
+    while not env.step(zero)[2]:                           # the detour: to the limit
+        steps += 1
+    assert steps == 3 and env.dmc._reset_next_step
+    bench._restore(env, snap)
+    outcomes = [env.step(zero) for _ in range(4)]          # no reset in between: the same episode ends
+    assert [o[2] for o in outcomes] == [False, False, False, True]
+    assert all(o[1] is not None for o in outcomes) and env._frames == 1000
+    env.close()
+
+
 def test_smcrank_records_every_particles_actions():
     """The recorder stands in for planner.sample_action: SMC calls it once per planning step with all N_p
     particles, and the action it returns is the first recorded action of the particle it names."""
