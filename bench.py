@@ -42,7 +42,7 @@ from planner import make_planner, smc_log_weights
 from config import PRESETS, Config
 from replay import Replay
 from train import EVAL_SEED_OFFSET, update
-from world_model import WorldModel
+from world_model import WorldModel, gumbel_noise
 
 
 def build(cfg, obs_shape, action_dim, device="cpu"):
@@ -976,7 +976,8 @@ def _load_for_eval(cfg, run):
 def _real_log_w(env, state, actions, wm, agent, gamma, generator):
     """Eq. 6's log w of each particle from the real env: its L actions [L, N_p, D] executed open-loop from
     the env's current state (restored after each particle and at the end), the real observations filtered
-    from the real posterior `state` [1, ...]: log w over all L steps and over the first alone, [N_p] each;
+    from the real posterior `state` [1, ...] (one noise draw shared by the particles' posterior samples, so
+    that their values differ through what they observed): log w over all L steps and over the first alone;
     None when a rollout reaches the end of the episode before L steps."""
     L, N = actions.shape[:2]
     snap, rewards, observations = _snapshot(env), torch.zeros(L, N), []
@@ -998,7 +999,11 @@ def _real_log_w(env, state, actions, wm, agent, gamma, generator):
         values = [agent.value(wm.rssm.feat(s))]
         seen = torch.stack(observations, 1)                                   # [L, N_p, obs]
         for h in range(L):
-            s, _ = wm.rssm.obs_step(s, actions[h], wm.embed(seen[h]), torch.zeros(N, dtype=torch.bool), generator)
+            # one Gumbel noise for all particles' posterior samples (common random numbers): their values
+            # differ through what they observed, not through the luck of the filter's draws
+            noise = gumbel_noise(seen.new_empty(wm.rssm.groups, wm.rssm.classes), generator)
+            s, _ = wm.rssm.obs_step(s, actions[h], wm.embed(seen[h]), torch.zeros(N, dtype=torch.bool), generator,
+                                    with_prior=False, noise=noise.expand(N, -1, -1))
             values.append(agent.value(wm.rssm.feat(s)))
         values = torch.stack(values)                                          # [L+1, N_p]
     # the first step alone is the one action that is executed, before open-loop actions drift from the
