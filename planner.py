@@ -113,12 +113,12 @@ class SMCPlanner:
                 log_w = torch.zeros_like(log_w)
         # NOTE (not in the paper): --smc_shared_noise gives all particles one draw of the latent's noise per
         # step (common random numbers, as --shared_noise does for line 14's candidates), so that log w could
-        # rank the particles' actions rather than the luck of their imagined draws. On three walker_stand
-        # checkpoints (`bench.py smcrank`: each particle's actions executed in the real env, 100 states) it
-        # moved the rank correlation of log w with the particles' real log w from 0.10 / -0.05 / 0.21 to
-        # 0.14 / 0.01 / 0.20 and the draw's real gain from -0.25 / -0.25 / 0.07 to 0.26 / 0.04 / 0.21 (a perfect
-        # ranking: 1.6-5.1): the dynamics' noise is not what keeps SMC from ranking its particles, so the
-        # default stays Eq. 6's own draw per particle.
+        # rank the particles' actions rather than the luck of their imagined draws. Measured with `bench.py
+        # smcrank` (each particle's actions executed in the real env; 100 states of one walker_stand episode,
+        # three checkpoints): the rank correlation of log w with the particles' real log w went 0.13 / -0.03 /
+        # 0.25 -> 0.20 / 0.02 / 0.21 and the draw's real gain over a uniform draw -0.21 / -0.23 / +0.09 -> +0.16 /
+        # +0.03 / +0.23 (standard errors 0.03-0.29; a perfect ranking gains 1.4-4.9): the dynamics' noise is
+        # not what keeps SMC from ranking its particles, so the default stays Eq. 6's own draw per particle.
         # NOTE (not in the paper): Eq. 6 weighs by exp(A) in raw reward units, so how greedy the draw
         # is depends on the task's reward scale. `--smc_temp` and `--smc_retnorm` divide the log-weights
         # by a temperature and by the actor's return scale S (DreamerV3's return normalisation);
