@@ -405,6 +405,7 @@ PUBLISHED_50K = {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 5
 # (label, sweep set) rows: each names what sets it apart, "/ S" = L_div and L_cst divided by the return scale
 TARGET_ROWS = [
     ("flat, defaults (train_ratio 64, 64 imagination starts)", "flat_tr64_s64"),
+    ("flat, defaults, acting with its policy as DreamerV3 does (trained without planning)", "flat_tr64_s64_no_planning"),
     ("flat, train_ratio 64, 128 starts", "flat_tr64"),
     ("flat, train_ratio 32, 128 starts (the previous defaults)", "flat_wm1e3"),
     ("flat, train_ratio 32, 128 starts, --critic_lr 1e-3", "flat_critic1e3"),
