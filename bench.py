@@ -898,11 +898,11 @@ def bench_planeval(args):
     print("| --- |" + " --- |" * len(args.planners))
     rows = {}
     for run in args.runs:
-        cells = {}
-        for planner in args.planners:
-            cfg, _ = parse_args(["--eval", run, "--planner", planner, "--eval_episodes", str(args.episodes),
-                                 *shlex.split(args.extra), "--device", "cpu"])
-            wm, agent = _load_for_eval(cfg, run)
+        flags = lambda p: ["--eval", run, "--planner", p, "--eval_episodes", str(args.episodes), *shlex.split(args.extra),
+                           "--device", "cpu"]
+        cfgs, cells = {p: parse_args(flags(p))[0] for p in args.planners}, {}
+        wm, agent = _load_for_eval(cfgs[args.planners[0]], run)   # once per run: the planner does not change what is built
+        for planner, cfg in cfgs.items():
             result = run_eval(cfg, wm, agent, torch.Generator().manual_seed(cfg.seed + 2))   # train.py --eval's seed
             cells[planner] = result
             if out_dir:
@@ -962,15 +962,9 @@ def _ranks(x):
 
 def _load_for_eval(cfg, run):
     """The world model and agent of a run's checkpoint, built for `cfg` as `train.py --eval DIR` builds them."""
-    from train import build, env_options, load_checkpoint
-    env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
-    wm, agent, _ = build(cfg, env)
+    from train import load_trained
+    env, wm, agent = load_trained(cfg, run)
     env.close()
-    try:
-        load_checkpoint(f"{run}/checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
-                        {"cpu": torch.Generator(), "model": torch.Generator()})
-    except (FileNotFoundError, RuntimeError) as e:
-        raise SystemExit(f"error: {e}")
     return wm, agent
 
 

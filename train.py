@@ -519,8 +519,9 @@ def run_eval(cfg, wm, agent, generator, record=False):
     return out
 
 
-def eval_saved_run(cfg, run_dir):
-    """`python train.py --eval DIR`: evaluate DIR's checkpoint, redraw its plots, write eval.json."""
+def load_trained(cfg, run_dir):
+    """(env, world model, agent) with the weights of DIR/checkpoint.pt, built for cfg; a missing or corrupt
+    checkpoint is an error message and exit code 2. The env (seed cfg.seed) is the caller's to close."""
     import envs
     env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
     wm, agent, _ = build(cfg, env)
@@ -528,8 +529,15 @@ def eval_saved_run(cfg, run_dir):
         load_checkpoint(Path(run_dir) / "checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
                         {"cpu": torch.Generator(), "model": torch.Generator(device=cfg.device)})
     except (FileNotFoundError, RuntimeError) as e:
+        env.close()
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
+    return env, wm, agent
+
+
+def eval_saved_run(cfg, run_dir):
+    """`python train.py --eval DIR`: evaluate DIR's checkpoint, redraw its plots, write eval.json."""
+    env, wm, agent = load_trained(cfg, run_dir)
     generator = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)
     result = run_eval(cfg, wm, agent, generator, record=True)
     make_plots(run_dir, env.unit_names, result.pop("trace"))

@@ -339,9 +339,9 @@ class RSSM(nn.Module):
 
             h_t = self._deter_step(state, action)
             logprobs = self._dist(prior_net(h_t))              [..., G, K]   (p(z_t | h_t), unimix)
-            z_t = self._sample(logprobs, generator, noise)     [..., G, K]   (noise: the first
-                  candidate's gumbel_noise(logprobs[0]) with shared_noise and a candidate axis,
-                  action.dim() > 2; else None: shared_noise means nothing for action [N, A])
+            z_t = self._sample(logprobs, generator, noise)     [..., G, K]   (noise: the one given;
+                  else the first candidate's gumbel_noise(logprobs[0]) with shared_noise and a candidate
+                  axis, action.dim() > 2; else None: shared_noise means nothing for action [N, A])
         -> {"deter": h_t, "stoch": z_t, "logprobs": logprobs}
         """
         # BEGIN ASSIGNMENT rssm_step
