@@ -921,10 +921,12 @@ def bench_planeval(args):
 # smcrank: do SMC's weights pick the particles that really do better? (results/sweep.md)
 # ----------------------------------------------------------------------------------------------
 
-class _ActionRecorder:
-    """Stands in for planner.sample_action and keeps what it returns: SMC samples one [N_p, D] action
-    per planning step, so particle n's L actions are calls[h][n] (SMC without --smc_resample keeps its
-    particles in place)."""
+class _Recorder:
+    """Stands in for a function and keeps what it returns. For planner.sample_action: SMC samples one
+    [N_p, D] action per planning step, so particle n's L actions are calls[h][n] (SMC without
+    --smc_resample keeps its particles in place). For the agent's value and the world model's reward
+    mean: v(s_0), then per step r_h and v(s_{h+1}), each [N_p] (plus the [1] value at the real state
+    that Acting logs)."""
 
     def __init__(self, sample):
         self.sample, self.calls = sample, []
@@ -956,8 +958,18 @@ def _restore(env, snap):
 
 
 def _ranks(x):
-    """Ranks 0 .. N-1 of x [N] (ties broken by position): their correlation is Spearman's, without tie correction."""
-    return x.argsort().argsort().float()
+    """Ranks 0 .. N-1 of x [N], tied values sharing their mean rank: the correlation of two such rank
+    vectors is Spearman's (with ties, as reward sums of 0/1 rewards have). NaN when x is constant."""
+    less = (x[None, :] < x[:, None]).sum(1)                 # [N]: how many are below x_i
+    same = (x[None, :] == x[:, None]).sum(1)                # [N]: how many equal x_i (x_i included)
+    return less + (same - 1) / 2
+
+
+def _median_defined(xs):
+    """The median of the values that are not NaN (a rank correlation is undefined where one side is
+    constant: every particle's reward sum 0, say) and how many there were."""
+    xs = [x for x in xs if not math.isnan(x)]
+    return (statistics.median(xs) if xs else float("nan")), len(xs)
 
 
 def _load_for_eval(cfg, run):
@@ -973,7 +985,7 @@ def _real_log_w(env, state, actions, wm, agent, gamma, generator):
     the env's current state (restored after each particle and at the end), the real observations filtered
     from the real posterior `state` [1, ...] (one noise draw shared by the particles' posterior samples, so
     that their values differ through what they observed): log w over all L steps and over the first alone;
-    None when a rollout reaches the end of the episode before L steps."""
+    None when a rollout reaches the end of the episode before L steps. Also returns the real rewards [L, N_p]."""
     L, N = actions.shape[:2]
     snap, rewards, observations = _snapshot(env), torch.zeros(L, N), []
     try:
@@ -1003,7 +1015,7 @@ def _real_log_w(env, state, actions, wm, agent, gamma, generator):
         values = torch.stack(values)                                          # [L+1, N_p]
     # the first step alone is the one action that is executed, before open-loop actions drift from the
     # states they were sampled for
-    return smc_log_weights(rewards, values, gamma), smc_log_weights(rewards[:1], values[:2], gamma)
+    return smc_log_weights(rewards, values, gamma), smc_log_weights(rewards[:1], values[:2], gamma), rewards
 
 
 def bench_smcrank(args):
@@ -1020,42 +1032,65 @@ def bench_smcrank(args):
     the states; what the best particle would gain (a perfect ranking); the spread of the real log w; how much
     higher the imagined log w are (with --smc_loglik they hold the policy's log-likelihood too); and the
     same for the real first step's advantage r_0 + gamma v(s_1) - v(s_0) alone (the action that is executed,
-    before the open-loop actions drift from the states they were sampled for)."""
+    before the open-loop actions drift from the states they were sampled for).
+
+    Which part of log w carries the ranking: log w = (sum_h r_h) + (sum_h gamma v(s_{h+1}) - v(s_h)). The
+    last three columns rank each part alone, imagined against real (the median over the states where both
+    sides vary, their number in brackets): the reward model's sum over the L steps, the critic's part, and
+    the imagined first step's own advantage against the real one."""
     import planner as planner_module
     from config import parse_args
     from train import Acting, env_options
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
-          "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std | "
+          "rewards alone: rank corr. | critic's part alone: rank corr. | first step alone: rank corr. |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = {}
     for run in args.runs:
         cfg, _ = parse_args(["--eval", run, "--planner", "smc", *shlex.split(args.extra), "--device", "cpu"])
         if cfg.smc_resample:
             raise SystemExit("smcrank: --smc_resample moves particles between steps; run it without")
+        if cfg.n_p < 2:
+            raise SystemExit("smcrank: a ranking needs --n_p 2 or more particles")
         wm, agent = _load_for_eval(cfg, run)
         env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
         if not hasattr(env, "dmc"):
             raise SystemExit(f"smcrank: DeepMind Control tasks only (it saves and restores their MuJoCo state); got {cfg.task}")
         acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device("cpu"))
         generator, filter_gen = torch.Generator().manual_seed(cfg.seed + 2), torch.Generator().manual_seed(1)
-        recorder = _ActionRecorder(planner_module.sample_action)
+        recorder = _Recorder(planner_module.sample_action)
+        # the planner's imagined v(s_h) and r_h, per particle (instance attributes shadow the methods)
+        agent.value, wm.reward.mean = value_rec, reward_rec = _Recorder(agent.value), _Recorder(wm.reward.mean)
         # in reward units: the planner's log w times the divisor it applied (--smc_temp, --smc_retnorm)
         divisor = lambda: cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0)
-        m = {k: [] for k in ("corr", "gain", "best", "std", "optimism", "ess", "corr_first", "gain_first", "std_first")}
+        m = {k: [] for k in ("corr", "gain", "best", "std", "optimism", "ess", "corr_first", "gain_first", "std_first",
+                             "corr_rewards", "corr_critic", "corr_first_alone")}
         obs, done, t, ret = env.reset(), False, 0, 0.0
         acting.reset()
         planner_module.sample_action = recorder
         try:
             while not done:
-                recorder.calls.clear()
+                for rec in (recorder, value_rec, reward_rec):
+                    rec.calls.clear()
                 action, info = acting(obs, generator)
+                # the planner's own parts of log w: v(s_0), then v(s_1) .. v(s_L) [L+1, N_p] and r_0 .. r_{L-1} [L, N_p]
+                # (taken now: the real rollouts below call the critic too)
+                values = torch.stack([v for v in value_rec.calls if v.shape[0] == cfg.n_p])
+                rewards = torch.stack(reward_rec.calls)
                 if t % args.every == 0 and len(m["corr"]) < args.states:
                     real_log_w = _real_log_w(env, acting.state, torch.stack(recorder.calls), wm, agent, cfg.gamma, filter_gen)
                     if real_log_w is not None:   # None: a rollout reached the end of the episode within L steps
-                        real, real_first = real_log_w
+                        real, real_first, real_rewards = real_log_w
                         imagined = info["log_weights"]
                         w = torch.softmax(imagined, 0)                         # the draw's probabilities
-                        spearman = lambda x: torch.corrcoef(torch.stack([_ranks(imagined), _ranks(x)]))[0, 1].item()
+                        rank_corr = lambda x, y: torch.corrcoef(torch.stack([_ranks(x), _ranks(y)]))[0, 1].item()
+                        spearman = lambda x: rank_corr(imagined, x)
+                        imag_sum, real_sum = rewards.sum(0), real_rewards.sum(0)
+                        m["corr_rewards"].append(rank_corr(imag_sum, real_sum))
+                        m["corr_critic"].append(rank_corr(smc_log_weights(rewards, values, cfg.gamma) - imag_sum,
+                                                          real - real_sum))
+                        m["corr_first_alone"].append(rank_corr(smc_log_weights(rewards[:1], values[:2], cfg.gamma),
+                                                               real_first))
                         m["corr"].append(spearman(real))
                         m["gain"].append(((w * real).sum() - real.mean()).item())
                         m["best"].append((real.max() - real.mean()).item())
@@ -1069,6 +1104,7 @@ def bench_smcrank(args):
                 ret, t = ret + reward, t + 1
         finally:
             planner_module.sample_action = recorder.sample
+            del agent.value, wm.reward.mean            # the methods again
             env.close()
         if not m["corr"]:
             raise SystemExit(f"smcrank: no state of {run}'s episode had {cfg.plan_horizon} steps left")
@@ -1080,9 +1116,14 @@ def bench_smcrank(args):
             "imagined_minus_real": statistics.fmean(m["optimism"]), "ess_median": statistics.median(m["ess"]),
             "rank_corr_first_median": statistics.median(m["corr_first"]), "gain_draw_first": statistics.fmean(m["gain_first"]),
             "real_first_std": statistics.fmean(m["std_first"]), "episode_return": ret}
+        for key in ("corr_rewards", "corr_critic", "corr_first_alone"):
+            r[f"rank_{key}_median"], r[f"rank_{key}_states"] = _median_defined(m[key])
+        parts = " | ".join(f"{r[f'rank_{key}_median']:.2f} ({r[f'rank_{key}_states']})"
+                           for key in ("corr_rewards", "corr_critic", "corr_first_alone"))
         print(f"| {run} | {n} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} +- {r['gain_draw_sem']:.2f} | "
               f"{r['gain_best']:.2f} | {r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} | "
-              f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} |", flush=True)
+              f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} | {parts} |",
+              flush=True)
     print(json.dumps({"every": args.every, "extra": args.extra, "runs": rows}))
 
 

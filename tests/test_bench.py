@@ -1,7 +1,8 @@
 """bench.py learn and sweep --collect_only: the results tables are computed from finished runs only;
 bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible;
 bench.py throughput: its FLOP count of an update; bench.py targets: the headline table from run logs;
-bench.py smcrank: the detour into the real env leaves the episode as it was, and the recorded actions are SMC's."""
+bench.py smcrank: the detour into the real env leaves the episode as it was, the recorded actions, values and
+rewards are SMC's, and its ranks give tied values their mean rank."""
 
 import json
 import math
@@ -283,7 +284,7 @@ def test_smcrank_records_every_particles_actions():
     torch.manual_seed(0)
     wm, agent, _ = build(cfg, env)
     env.close()
-    recorder = bench._ActionRecorder(planner.sample_action)
+    recorder = bench._Recorder(planner.sample_action)
     planner.sample_action = recorder
     try:
         state = wm.rssm.initial(1)
@@ -292,3 +293,40 @@ def test_smcrank_records_every_particles_actions():
         planner.sample_action = recorder.sample
     assert len(recorder.calls) == 3 and all(a.shape == (6, env.action_dim) for a in recorder.calls)
     assert torch.equal(action, recorder.calls[0][info["index"]])
+
+
+def test_smcrank_records_the_values_and_rewards_that_make_smcs_log_weights():
+    """Recorders on the critic's value and the reward model's mean see v(s_0), then r_h and v(s_{h+1}) per
+    step, [N_p] each: Eq. 6 on what they recorded gives the planner's own log w, so smcrank's split of
+    log w into the reward sum and the critic's part is a split of the weights SMC drew from."""
+    import envs
+    import planner
+    import torch
+    from train import build
+    cfg = config.Config(task="cartpole_balance", n_p=6, plan_horizon=3)
+    env = envs.make_env(cfg.task)
+    torch.manual_seed(0)
+    wm, agent, _ = build(cfg, env)
+    env.close()
+    agent.value, wm.reward.mean = values, rewards = bench._Recorder(agent.value), bench._Recorder(wm.reward.mean)
+    _, info = planner.SMCPlanner(wm, agent, cfg).act(wm.rssm.initial(1), torch.Generator().manual_seed(0))
+    assert len(values.calls) == 4 and len(rewards.calls) == 3
+    assert all(v.shape == (6,) for v in values.calls + rewards.calls)
+    got = planner.smc_log_weights(torch.stack(rewards.calls), torch.stack(values.calls), cfg.gamma)
+    torch.testing.assert_close(got, info["log_weights"], rtol=0, atol=1e-5)
+    del agent.value, wm.reward.mean
+    assert not isinstance(agent.value, bench._Recorder)
+
+
+def test_smcrank_ranks_give_ties_their_mean_rank():
+    """Spearman's correlation with ties: reward sums of 0/1 rewards tie often, and a tie broken by position
+    would make up an order that is not there."""
+    import torch
+    assert bench._ranks(torch.tensor([3.0, 1.0, 2.0])).tolist() == [2.0, 0.0, 1.0]
+    assert bench._ranks(torch.tensor([0.0, 2.0, 0.0, 1.0, 0.0])).tolist() == [1.0, 4.0, 1.0, 3.0, 1.0]
+    x = torch.randn(50)
+    assert torch.equal(bench._ranks(x), x.argsort().argsort().float())   # no ties: the plain ranks
+    ties = torch.tensor([0.0, 0.0, 1.0, 1.0])
+    rho = torch.corrcoef(torch.stack([bench._ranks(ties), bench._ranks(torch.tensor([0.0, 0.0, 1.0, 1.0]))]))[0, 1]
+    assert rho.item() == pytest.approx(1.0)
+    assert math.isnan(bench._median_defined([float("nan")])[0]) and bench._median_defined([float("nan"), 0.5]) == (0.5, 1)
