@@ -928,13 +928,13 @@ class _Recorder:
     mean: v(s_0), then per step r_h and v(s_{h+1}), each [N_p] (plus the [1] value at the real state
     that Acting logs)."""
 
-    def __init__(self, sample):
-        self.sample, self.calls = sample, []
+    def __init__(self, fn):
+        self.fn, self.calls = fn, []
 
     def __call__(self, *args, **kwargs):
-        action = self.sample(*args, **kwargs)
-        self.calls.append(action)
-        return action
+        out = self.fn(*args, **kwargs)
+        self.calls.append(out)
+        return out
 
 
 def _snapshot(env):
@@ -1043,7 +1043,7 @@ def bench_smcrank(args):
     from train import Acting, env_options
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
           "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std | "
-          "rewards alone: rank corr. | critic's part alone: rank corr. | first step alone: rank corr. |")
+          "rewards alone: rank corr. | critic's part alone: rank corr. | imagined vs real first step: rank corr. |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = {}
     for run in args.runs:
@@ -1103,7 +1103,7 @@ def bench_smcrank(args):
                 obs, reward, done, _ = env.step(action)
                 ret, t = ret + reward, t + 1
         finally:
-            planner_module.sample_action = recorder.sample
+            planner_module.sample_action = recorder.fn
             del agent.value, wm.reward.mean            # the methods again
             env.close()
         if not m["corr"]:

@@ -290,7 +290,7 @@ def test_smcrank_records_every_particles_actions():
         state = wm.rssm.initial(1)
         action, info = planner.SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))
     finally:
-        planner.sample_action = recorder.sample
+        planner.sample_action = recorder.fn
     assert len(recorder.calls) == 3 and all(a.shape == (6, env.action_dim) for a in recorder.calls)
     assert torch.equal(action, recorder.calls[0][info["index"]])
 
