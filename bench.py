@@ -131,7 +131,7 @@ def gflop_per_update(cfg, device="cpu"):
     with FlopCounterMode(display=False) as wm_count:
         post, _ = wm.update(batch)
     with FlopCounterMode(display=False) as ac_count:
-        agent.update(wm, post, torch.Generator(device=device).manual_seed(0))
+        agent.update(wm, post, torch.Generator(device=device).manual_seed(0), replay=batch)
     return wm_count.get_total_flops() / 1e9, ac_count.get_total_flops() / 1e9
 
 
@@ -381,6 +381,10 @@ SWEEP_SETS = {
                                            "--imag_starts", "64"],
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
+    # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight
+    # 0.3 as there), at the tiny defaults otherwise: does it tie the critic's values to the returns really obtained?
+    "focus_repval": ["--repval_scale", "0.3"],
+    "flat_repval": ["--preference", "off", "--repval_scale", "0.3"],
     # a further candidate, not run yet
     "flat_all_starts": at_32("--preference", "off", "--imag_starts", "0"),
     # the critic's learning rate at 1e-3 (3e-4 at the defaults): a faster critic alone, at no cost in updates
@@ -683,6 +687,12 @@ def bench_probe(args):
                         if agent.use_prompt else {})
         print(f"{run}: std of pi_phi2 per imagination step (0 = real states): "
               + " ".join(f"{x:.2f}" for x in stds[:cfg.horizon]))
+        # what the model predicts along the imagined path, against what the replay holds: an imagined
+        # reward far above any replayed one is the model being exploited, not a return the agent can get
+        imag_reward = traj["reward"].detach().mean(1)                                   # [H]
+        print(f"    imagined reward per step (mean over starts): " + " ".join(f"{x:.3f}" for x in imag_reward.tolist())
+              + f"; the batch's replayed reward: mean {batch['reward'].mean().item():.3f}, max {batch['reward'].max().item():.3f}")
+        print(f"    critic's value per imagination step: " + " ".join(f"{x:.1f}" for x in traj["value"].detach().mean(1).tolist()))
         for name, (mean_grad, share_up) in grads.items():
             print(f"    {name:7s} mean d loss / d std_0 = {mean_grad:+.2e}   share of the elements it reaches that it pushes up: "
                   f"{share_up:.2f}")
@@ -693,6 +703,8 @@ def bench_probe(args):
                 print(f"    {name:7s} mean d loss / d logit of pi_phi1 = {mean_grad:+.2e}   share of units it selects more: "
                       f"{share_up:.2f}")
         out[run] = {"std_by_step": [round(x, 3) for x in stds[:cfg.horizon]],
+                    "imag_reward_by_step": [round(x, 4) for x in imag_reward.tolist()],
+                    "replay_reward_mean": batch["reward"].mean().item(), "replay_reward_max": batch["reward"].max().item(),
                     **{f"grad_std0_{k}": v[0] for k, v in grads.items()},
                     **{f"grad_logit_{k}": v[0] for k, v in prompt_grads.items()}}
         if agent.use_prompt:   # (4)
@@ -833,7 +845,7 @@ def fit_actor_critic(cfg, wm, replay, env, updates, seed, progress=False):
         batch = replay.sample(cfg.batch_size, cfg.batch_length, gens["cpu"])
         with torch.no_grad():   # posterior states of the batch, as a world-model update would give them
             post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=gens["model"])
-        history.append(agent.update(wm, post, gens["model"]))
+        history.append(agent.update(wm, post, gens["model"], replay=batch))
     return agent, history
 
 

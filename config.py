@@ -162,6 +162,7 @@ class Config:
     # 523.3 / 488.4 without it (walker_stand's spread 181 -> 104). At the tiny defaults (64 with 64 starts) with
     # it: 620.2 / 571.2 / 470.4; not measured there without it.
     div_cst_retnorm: bool = field(default=True, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda); false = Eq. 5 beside the normalised return"})
+    repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
     critic_lr: float = field(default=3e-4, metadata={"help": "critic Adam learning rate (paper preset: 3e-5)"})
@@ -299,7 +300,7 @@ def validate(cfg: Config, check_task=None) -> None:
                  "mppi_samples", "mppi_elites", "mppi_horizon"):
         need(getattr(c, name) >= 1, f"--{name} must be >= 1 (got {getattr(c, name)})")
     for name in ("prefill", "eval_episodes", "episode_frames", "imag_starts", "mppi_policy_samples", "train_ratio", "free_nats",
-                 "pred_scale", "dyn_scale", "rep_scale", "eta", "div_scale", "cst_scale", "slow_critic_scale"):
+                 "pred_scale", "dyn_scale", "rep_scale", "eta", "div_scale", "cst_scale", "slow_critic_scale", "repval_scale"):
         need(getattr(c, name) >= 0, f"--{name} must be >= 0 (got {getattr(c, name)})")
     for name in ("checkpoint_every_s", "smc_temp", "wm_lr", "wm_eps", "wm_clip", "actor_lr", "critic_lr", "ac_eps", "ac_clip",
                  "mppi_temperature"):

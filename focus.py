@@ -103,6 +103,31 @@ def lambda_return(reward, value, cont, gamma, lam):
     # END ASSIGNMENT lambda_return
 
 
+def replay_lambda_return(reward, value, cont, is_first, gamma, lam):
+    """The lambda-return of a replayed [B, T] window, on the rewards that really came (row t holds what
+    arrived with o_t: reward[t] = r_t, cont[t] = c_t, is_first[t]; value [B, T] = v(s_t) at the posterior
+    states):
+
+        R_t = r_{t+1} + gamma * c_{t+1} * ((1 - lam) * v_{t+1} + lam * R_{t+1})     if s_{t+1} follows s_t
+        R_t = v_t                                                                     at the window's last row
+                                                                                      and where row t+1 starts
+                                                                                      a new episode
+
+    Returns (R [B, T], weight [B, T]): weight 1 where R_t has a real next step, 0 where it is only v_t
+    (a window may cross into the next episode: the step into its first row is no transition).
+    NOTE (not in the paper) at --repval_scale, where it is used.
+    """
+    B, T = reward.shape
+    R, out, weights = value[:, T - 1], [value[:, T - 1]], [torch.zeros_like(value[:, 0])]
+    for t in reversed(range(T - 1)):
+        nxt = reward[:, t + 1] + gamma * cont[:, t + 1] * ((1 - lam) * value[:, t + 1] + lam * R)
+        cut = is_first[:, t + 1]
+        R = torch.where(cut, value[:, t], nxt)
+        out.append(R)
+        weights.append((~cut).to(value.dtype))
+    return torch.stack(out[::-1], 1), torch.stack(weights[::-1], 1)   # [B, T] each
+
+
 def imagination_weights(cont, gamma):
     """w_t = prod_{j<t} gamma * c_j: how much imagined step t counts in the actor and critic losses.
 
@@ -576,9 +601,13 @@ class Focus(nn.Module):
         return normal_entropy(std)                                             # [H, N]
         # END ASSIGNMENT actor_loss
 
-    def update(self, wm, post, generator=None):
-        """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...]."""
+    def update(self, wm, post, generator=None, replay=None):
+        """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...].
+
+        replay: the world model's batch (its reward, cont, is_first [B, T]), for --repval_scale > 0."""
         cfg = self.cfg
+        if cfg.repval_scale > 0 and replay is None:
+            raise ValueError("--repval_scale > 0 trains the critic on the replayed rewards too: pass the batch as replay=")
         # NOTE (not in the paper): Algorithm 1 line 8 draws a fresh observation o_1 from the buffer; we
         # start from the posterior states of the world-model batch just trained on (DreamerV3), which
         # saves a second pass of the encoder and the filter.
@@ -612,6 +641,24 @@ class Focus(nn.Module):
             slow_target = self.slow_critic.mean(feat)                          # [H, N]
         loss_critic = critic_loss(self.critic.logits(feat), ret, slow_target, weight, self.critic.bins,
                                   cfg.slow_critic_scale)
+        repval = None
+        if cfg.repval_scale > 0:
+            # NOTE (not in the paper): Eq. 5 trains the critic on imagined trajectories only, so nothing
+            # ties its values to the rewards the agent really gets. This adds the same loss on the replayed
+            # window's posterior states, against lambda-returns of the replayed rewards (replay_lambda_return,
+            # bootstrapped with the critic's own values), at weight --repval_scale: the replay value loss of
+            # DreamerV3's later version (0.3 there; it bootstraps with the imagined returns of each replayed
+            # state, which here exist only for the --imag_starts subset). Measured on humanoid_stand, where
+            # the critic's values at real states rise to 25-63 while the returns obtained from them stay
+            # below 2: results/sweep.md, "A critic with nothing real to hold on to".
+            rep_feat = wm.rssm.feat({k: v.detach() for k, v in post.items()})         # [B, T, F]
+            with torch.no_grad():
+                rep_ret, rep_weight = replay_lambda_return(replay["reward"], self.value(rep_feat), replay["cont"],
+                                                           replay["is_first"], cfg.gamma, cfg.lam)
+                rep_slow = self.slow_critic.mean(rep_feat)
+            repval = critic_loss(self.critic.logits(rep_feat), rep_ret, rep_slow, rep_weight, self.critic.bins,
+                                 cfg.slow_critic_scale)
+            loss_critic = loss_critic + cfg.repval_scale * repval
         self.critic_opt.zero_grad(set_to_none=True)
         loss_critic.backward()
         critic_grad = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.ac_clip)
@@ -631,6 +678,9 @@ class Focus(nn.Module):
             # the std at the real states imagination starts from: the std the agent acts with
             "action_std_start": traj["first"]["std"].detach().mean().item(),
         }
+        if repval is not None:
+            metrics["repval_loss"] = repval.item()
+            metrics["replay_return"] = (rep_ret * rep_weight).sum().item() / max(rep_weight.sum().item(), 1.0)
         if self.use_prompt:
             freq = traj["first"]["u_units"].detach().round().mean((0, 1))      # [U] selection frequency
             metrics["prompt_density"] = freq.mean().item()

@@ -1667,3 +1667,75 @@ def test_div_cst_indicator_chooses_whether_the_indicators_pass_a_gradient(indica
         assert not torch.allclose(through_input, through_both)         # and the indicators another
         torch.testing.assert_close(got, through_input if indicator == "constant" else through_both)
         torch.testing.assert_close(traj[term], norm(loss(first["mean"], first["std"], first["u"].detach())))
+
+
+# ----------------------------------------------------------------------------------------------
+# --repval_scale: the critic also learns from the replayed rewards (DreamerV3's replay value loss)
+# ----------------------------------------------------------------------------------------------
+
+def replay_lambda_return_literal(reward, value, cont, is_first, gamma, lam):
+    """Per window b, walking back from its last row: R_t = v_t at the last row and where row t+1 starts a
+    new episode (weight 0); else R_t = r_{t+1} + gamma c_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}) (weight 1)."""
+    B, T = len(reward), len(reward[0])
+    ret, weight = [[0.0] * T for _ in range(B)], [[0.0] * T for _ in range(B)]
+    for b in range(B):
+        for t in reversed(range(T)):
+            if t == T - 1 or is_first[b][t + 1]:
+                ret[b][t] = value[b][t]
+            else:
+                ret[b][t] = reward[b][t + 1] + gamma * cont[b][t + 1] * (
+                    (1 - lam) * value[b][t + 1] + lam * ret[b][t + 1])
+                weight[b][t] = 1.0
+    return ret, weight
+
+
+@pytest.mark.parametrize("lam", [0.95, 0.0, 1.0])
+def test_replay_lambda_return_matches_literal_loop(lam):
+    """The batched replay return equals the literal loop, on windows that cross into a new episode
+    (is_first inside the window) and hold a terminal (c = 0)."""
+    g = torch.Generator().manual_seed(0)
+    B, T = 3, 7
+    reward, value = torch.rand(B, T, generator=g), 10 * torch.rand(B, T, generator=g)
+    cont = torch.ones(B, T)
+    cont[0, 4] = 0.0                                  # window 0: a terminal at row 4
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[1, 3] = True                             # window 1: a new episode from row 3 on
+    is_first[2, 6] = True                             # window 2: only its last row is the next episode
+    is_first[2, 0] = True                             # a first row of the window's own episode changes nothing
+    got, weight = focus.replay_lambda_return(reward, value, cont, is_first, 0.9, lam)
+    want, want_w = replay_lambda_return_literal(reward.tolist(), value.tolist(), cont.tolist(), is_first.tolist(), 0.9, lam)
+    torch.testing.assert_close(got, torch.tensor(want), rtol=1e-5, atol=1e-5)
+    assert weight.tolist() == want_w
+    assert weight[1, 2] == 0 and got[1, 2] == value[1, 2]        # the step into the next episode is no transition
+
+
+def test_replay_lambda_return_by_hand():
+    """T = 3, rewards (., 1, 2), values (10, 20, 30), gamma 0.5: R_2 = v_2 = 30 (weight 0); with lam = 0
+    R_1 = 2 + 0.5 * 30 = 17, R_0 = 1 + 0.5 * 20 = 11; with lam = 1 R_0 = 1 + 0.5 * 17 = 9.5."""
+    reward, value = torch.tensor([[5.0, 1.0, 2.0]]), torch.tensor([[10.0, 20.0, 30.0]])
+    cont, is_first = torch.ones(1, 3), torch.tensor([[True, False, False]])
+    ret, weight = focus.replay_lambda_return(reward, value, cont, is_first, 0.5, 0.0)
+    assert ret.tolist() == [[11.0, 17.0, 30.0]] and weight.tolist() == [[1.0, 1.0, 0.0]]
+    ret, _ = focus.replay_lambda_return(reward, value, cont, is_first, 0.5, 1.0)
+    assert ret.tolist() == [[9.5, 17.0, 30.0]]
+
+
+def test_repval_trains_the_critic_on_the_replay_and_leaves_the_actor_step_alone():
+    """With --repval_scale the actor's step is the same (the replay loss is the critic's alone, taken after
+    the actor's step, and draws no random numbers); the critic's differs; without the batch it refuses."""
+    batch = random_batch(4, 8, torch.Generator().manual_seed(0))     # the batch make_models filtered into post
+    states = {}
+    for scale in (0.0, 0.3):
+        cfg = small_cfg(repval_scale=scale)
+        wm, agent, post = make_models(cfg)
+        if scale:
+            with pytest.raises(ValueError, match="replay"):
+                agent.update(wm, post, torch.Generator().manual_seed(0))
+        metrics = agent.update(wm, post, torch.Generator().manual_seed(0), replay=batch)
+        assert ("repval_loss" in metrics) == (scale > 0)
+        states[scale] = (copy.deepcopy(agent.actor.state_dict()), copy.deepcopy(agent.critic.state_dict()), metrics)
+    (actor0, critic0, m0), (actor1, critic1, m1) = states[0.0], states[0.3]
+    assert all(torch.equal(v, actor1[k]) for k, v in actor0.items())
+    assert m0["actor_loss"] == m1["actor_loss"]
+    assert any(not torch.equal(v, critic1[k]) for k, v in critic0.items())
+    assert math.isfinite(m1["repval_loss"]) and m1["critic_loss"] > m0["critic_loss"]
