@@ -238,10 +238,13 @@ def make_plots(logdir, unit_names, trace=None):
     # Is the critic learning? Its value at the real states the agent acted from, against the
     # discounted return those states actually led to (EpisodeRecorder.calibration), and the imagined
     # lambda-return it is trained on.
-    plots.line_plot({"critic v(s_t) at real states": curve("calib_value"),
-                     "discounted return obtained from s_t": curve("calib_return"),
-                     "imagined lambda-return (critic target)": curve("imag_return"),
-                     "return scale S": curve("return_scale")},
+    calibration = {"critic v(s_t) at real states": curve("calib_value"),
+                   "discounted return obtained from s_t": curve("calib_return"),
+                   "imagined lambda-return (critic target)": curve("imag_return"),
+                   "return scale S": curve("return_scale")}
+    if any("replay_return" in r for r in rows):   # --repval_scale: the critic's second target
+        calibration["replay lambda-return (critic target, --repval_scale)"] = curve("replay_return")
+    plots.line_plot(calibration,
                     "Value calibration (first 100 decisions of each training episode)", "env frames",
                     "value", logdir / "plots" / "value_calibration.png")
     plots.line_plot({"action std of pi_phi2, imagination": curve("action_std"),
