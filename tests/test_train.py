@@ -396,3 +396,7 @@ def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, c
     assert 0.0 < both["beyond_box_step0"] < 1.0
     assert both["grad_std0_return_straight_through"] != both["grad_std0_return_clip"]
     assert set(both["imag_return_forced_std"]) == {"0.1", "0.3", "1.0"}
+    # the imagined reward per step against the replayed one (model exploitation shows as the first far above the second)
+    assert len(both["imag_reward_by_step"]) == cfg["horizon"] and both["imag_reward_by_step"] == none["imag_reward_by_step"]
+    assert both["replay_reward_max"] >= both["replay_reward_mean"]
+    assert "imagined reward per step" in text and "critic's value per imagination step" in text
