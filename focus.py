@@ -648,9 +648,11 @@ class Focus(nn.Module):
             # window's posterior states, against lambda-returns of the replayed rewards (replay_lambda_return,
             # bootstrapped with the critic's own values), at weight --repval_scale: the replay value loss of
             # DreamerV3's later version (0.3 there; it bootstraps with the imagined returns of each replayed
-            # state, which here exist only for the --imag_starts subset). Measured on humanoid_stand, where
-            # the critic's values at real states rise to 25-63 while the returns obtained from them stay
-            # below 2: results/sweep.md, "A critic with nothing real to hold on to".
+            # state, which here exist only for the --imag_starts subset). Measured on humanoid_stand (50K frames,
+            # one seed each; results/sweep.md, "A critic with nothing real to hold on to"): the critic's value at
+            # the real states 10.7 against 40.9 without it (FOCUS), 22.1 against 35.4 (flat), where the returns
+            # obtained from them are 0.1-0.2: less optimistic, not calibrated (its targets bootstrap from the
+            # critic itself), and neither run learned, so the default stays 0 (Eq. 5).
             rep_feat = wm.rssm.feat({k: v.detach() for k, v in post.items()})         # [B, T, F]
             with torch.no_grad():
                 rep_ret, rep_weight = replay_lambda_return(replay["reward"], self.value(rep_feat), replay["cont"],
