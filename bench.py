@@ -977,6 +977,11 @@ def _ranks(x):
     return less + (same - 1) / 2
 
 
+def _rank_corr(x, y):
+    """Spearman's rank correlation of x and y [N] (NaN when either is constant)."""
+    return torch.corrcoef(torch.stack([_ranks(x), _ranks(y)]))[0, 1].item()
+
+
 def _median_defined(xs):
     """The median of the values that are not NaN (a rank correlation is undefined where one side is
     constant: every particle's reward sum 0, say) and how many there were."""
@@ -1085,31 +1090,29 @@ def bench_smcrank(args):
                 for rec in (recorder, value_rec, reward_rec):
                     rec.calls.clear()
                 action, info = acting(obs, generator)
-                # the planner's own parts of log w: v(s_0), then v(s_1) .. v(s_L) [L+1, N_p] and r_0 .. r_{L-1} [L, N_p]
-                # (taken now: the real rollouts below call the critic too)
-                values = torch.stack([v for v in value_rec.calls if v.shape[0] == cfg.n_p])
-                rewards = torch.stack(reward_rec.calls)
                 if t % args.every == 0 and len(m["corr"]) < args.states:
+                    # the planner's own parts of log w: v(s_0), then v(s_1) .. v(s_L) [L+1, N_p] and r_0 .. r_{L-1}
+                    # [L, N_p] (taken before the real rollouts, which call the critic too)
+                    values = torch.stack([v for v in value_rec.calls if v.shape[0] == cfg.n_p])
+                    rewards = torch.stack(reward_rec.calls)
                     real_log_w = _real_log_w(env, acting.state, torch.stack(recorder.calls), wm, agent, cfg.gamma, filter_gen)
                     if real_log_w is not None:   # None: a rollout reached the end of the episode within L steps
                         real, real_first, real_rewards = real_log_w
                         imagined = info["log_weights"]
                         w = torch.softmax(imagined, 0)                         # the draw's probabilities
-                        rank_corr = lambda x, y: torch.corrcoef(torch.stack([_ranks(x), _ranks(y)]))[0, 1].item()
-                        spearman = lambda x: rank_corr(imagined, x)
                         imag_sum, real_sum = rewards.sum(0), real_rewards.sum(0)
-                        m["corr_rewards"].append(rank_corr(imag_sum, real_sum))
-                        m["corr_critic"].append(rank_corr(smc_log_weights(rewards, values, cfg.gamma) - imag_sum,
-                                                          real - real_sum))
-                        m["corr_first_alone"].append(rank_corr(smc_log_weights(rewards[:1], values[:2], cfg.gamma),
-                                                               real_first))
-                        m["corr"].append(spearman(real))
+                        m["corr_rewards"].append(_rank_corr(imag_sum, real_sum))
+                        m["corr_critic"].append(_rank_corr(smc_log_weights(rewards, values, cfg.gamma) - imag_sum,
+                                                           real - real_sum))
+                        m["corr_first_alone"].append(_rank_corr(smc_log_weights(rewards[:1], values[:2], cfg.gamma),
+                                                                real_first))
+                        m["corr"].append(_rank_corr(imagined, real))
                         m["gain"].append(((w * real).sum() - real.mean()).item())
                         m["best"].append((real.max() - real.mean()).item())
                         m["std"].append(real.std().item())
                         m["optimism"].append((imagined * divisor() - real).mean().item())
                         m["ess"].append(info["ess"].item())
-                        m["corr_first"].append(spearman(real_first))
+                        m["corr_first"].append(_rank_corr(imagined, real_first))
                         m["gain_first"].append(((w * real_first).sum() - real_first.mean()).item())
                         m["std_first"].append(real_first.std().item())
                 obs, reward, done, _ = env.step(action)

@@ -654,12 +654,12 @@ class Focus(nn.Module):
             # obtained from them are 0.1-0.2: less optimistic, not calibrated (its targets bootstrap from the
             # critic itself), and neither run learned, so the default stays 0 (Eq. 5).
             rep_feat = wm.rssm.feat({k: v.detach() for k, v in post.items()})         # [B, T, F]
+            rep_logits = self.critic.logits(rep_feat)      # one critic pass: the loss's logits and, detached, v(s_t)
             with torch.no_grad():
-                rep_ret, rep_weight = replay_lambda_return(replay["reward"], self.value(rep_feat), replay["cont"],
-                                                           replay["is_first"], cfg.gamma, cfg.lam)
+                rep_ret, rep_weight = replay_lambda_return(replay["reward"], self.critic.mean_of_logits(rep_logits),
+                                                           replay["cont"], replay["is_first"], cfg.gamma, cfg.lam)
                 rep_slow = self.slow_critic.mean(rep_feat)
-            repval = critic_loss(self.critic.logits(rep_feat), rep_ret, rep_slow, rep_weight, self.critic.bins,
-                                 cfg.slow_critic_scale)
+            repval = critic_loss(rep_logits, rep_ret, rep_slow, rep_weight, self.critic.bins, cfg.slow_critic_scale)
             loss_critic = loss_critic + cfg.repval_scale * repval
         self.critic_opt.zero_grad(set_to_none=True)
         loss_critic.backward()

@@ -131,7 +131,11 @@ class TwoHotHead(nn.Module):
         return self.net(feat)                                          # [..., 255]
 
     def mean(self, feat):
-        return symexp(self.logits(feat).softmax(-1) @ self.bins)         # [...]: sum_k p_k bins_k
+        return self.mean_of_logits(self.logits(feat))                     # [...]
+
+    def mean_of_logits(self, logits):
+        """The prediction from logits already computed: symexp(sum_k p_k bins_k), p = softmax(logits)."""
+        return symexp(logits.softmax(-1) @ self.bins)
 
     def loss(self, feat, target):
         """-log p(target) under the two-hot likelihood; target [...] in raw (not symlog) units."""
