@@ -47,10 +47,10 @@ import torch
 # (461 / 481, 260 / 548) and FOCUS was at 0.72 +- 0.08 of it on walker_stand; at 64 with 64 starts (and L_div,
 # L_cst divided by S, below; 50K frames, 3 seeds each, results/README.md) flat 485 / 549 / 441 on walker_stand /
 # cartpole_balance / reacher_easy, FOCUS 620 / 571 / 470 (398 / 499 / 214 at 32), FOCUS / flat 1.28 / 1.04 / 1.07
-# (cheetah_run, not tuned on, one seed: FOCUS 195 against 200 at 32). With 128 starts at 64 the flat
+# (cheetah_run, not tuned on, 3 seeds: FOCUS 264, flat 225). With 128 starts at 64 the flat
 # variant is higher still (549 / 598 / 654) and FOCUS / flat lower (1.10 / 0.92 / 0.65, FOCUS with L_div, L_cst / S).
 # What these defaults miss: FOCUS trained without planning scores higher (702 / 661 / 576, 3 seeds each), and a
-# FOCUS 50K run alone takes 24.5 min at one thread, over the 20-minute budget (results/sweep.md).
+# FOCUS 50K run alone takes 21.8 min at two threads (24.5 at one), over the 20-minute budget (results/sweep.md).
 # Every step budget counts ENVIRONMENT FRAMES (simulator control steps), like the paper's
 # "8M frames"; with action_repeat=2 the agent makes half as many decisions.
 
