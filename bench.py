@@ -21,9 +21,13 @@
                                   # trained runs' checkpoints acting with each planner on the same episodes
     python bench.py smcrank runs/a --states 100
                                   # SMC's particles executed in the real env: does log w rank them right?
+    python bench.py noreward --task finger_spin --sets focus_tr64_retnorm_s64 focus_tr64_retnorm_s64_no_div_cst
+                                  # actor-critic updates where every reward and value is 0 (no reward found
+                                  # yet): what the actor's own terms do to the policy's mean, std and prompts
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
 The models are untrained (except in probe, wmfit, acfit, planeval and smcrank): the cost of a planning call or an update does not depend on the weights.
+In noreward the untrained world model is the point: its zero-initialised reward and critic heads predict 0.
 """
 import argparse
 import dataclasses
@@ -377,6 +381,10 @@ SWEEP_SETS = {
     "flat_tr64_s64": ["--preference", "off", "--train_ratio", "64", "--imag_starts", "64"],
     "focus_tr64_retnorm_s64": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64"],
     # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?
+    "focus_tr64_retnorm_s64_gate": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
+                                    "--div_cst_gate", "true"],
+    "focus_tr64_retnorm_s64_no_div_cst": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
+                                          "--div_scale", "0", "--cst_scale", "0"],
     "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
                                            "--imag_starts", "64"],
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
@@ -930,6 +938,45 @@ def bench_planeval(args):
 
 
 # ----------------------------------------------------------------------------------------------
+# noreward: what the actor's own terms do before any reward has been seen (results/sweep.md)
+# ----------------------------------------------------------------------------------------------
+
+def bench_noreward(args):
+    """Actor-critic updates on one batch of posterior states of an untrained world model, whose reward and
+    critic heads are zero-initialised (as DreamerV3's): every imagined reward, value and return is 0 (to float
+    rounding: the mean of a uniform two-hot over symmetric bins), as in a sparse-reward task before the first
+    reward. The actor loss is then L_div + L_cst - eta * H alone
+    (Eq. 5 with V^lambda = 0), and this prints what it does to pi_phi2's |mean| (tanh: 1 = saturated) and std
+    at the real states and to the prompts' density, every --every updates, for each flag set."""
+    from config import parse_args
+    env = envs.make_env(args.task)
+    obs_shape, action_dim = env.obs_shape, env.action_dim
+    env.close()
+    print(f"{args.task} sizes (obs {obs_shape}, {action_dim} action dims), untrained world model: reward = value = 0; "
+          f"|mean| / std / prompt density of pi_phi2 at the real states, per update")
+    rows = {}
+    for name in args.sets:
+        cfg, _ = parse_args(["--task", args.task, *SWEEP_SETS[name], "--device", "cpu"])
+        torch.manual_seed(args.seed)
+        wm, agent = build(cfg, obs_shape, action_dim)
+        g = torch.Generator().manual_seed(args.seed)
+        batch = fake_replay(obs_shape, action_dim).sample(cfg.batch_size, cfg.batch_length, g)
+        with torch.no_grad():
+            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
+        trace = []
+        for i in range(args.updates + 1):
+            m = agent.update(wm, post, g)
+            assert abs(m["imag_return"]) < 1e-4, "the untrained heads should predict 0"
+            if i % args.every == 0:
+                trace.append({"update": i, "mean_abs": m["action_mean_abs_start"], "std": m["action_std_start"],
+                              "density": m.get("prompt_density")})
+        rows[name] = trace
+        cell = lambda t: f"{t['mean_abs']:.2f} / {t['std']:.2f}" + (f" / {t['density']:.2f}" if t["density"] is not None else "")
+        print(f"{name}: " + "   ".join(f"{t['update']}: {cell(t)}" for t in trace), flush=True)
+    print(json.dumps({"task": args.task, "updates": args.updates, "sets": rows}))
+
+
+# ----------------------------------------------------------------------------------------------
 # smcrank: do SMC's weights pick the particles that really do better? (results/sweep.md)
 # ----------------------------------------------------------------------------------------------
 
@@ -1206,6 +1253,14 @@ def main(argv=None):
     p.add_argument("--extra", default="", help='flags for every evaluation, e.g. --extra "--smc_retnorm true"')
     p.add_argument("--out", default="", help="also write one JSON file per run and planner into this folder")
     p.add_argument("--tag", default="", help="appended to the JSON files' names, e.g. --tag=-retnorm")
+    p = sub.add_parser("noreward", help="actor-critic updates with every reward and value 0: what L_div, L_cst, H do alone")
+    p.add_argument("--task", default="finger_spin", help="whose observation and action sizes (and control units: one per dim)")
+    p.add_argument("--sets", nargs="+", default=["focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_div_cst",
+                                                 "focus_tr64_retnorm_s64_gate"],
+                   choices=sorted(SWEEP_SETS), help="flag sets (bench.py sweep's)")
+    p.add_argument("--updates", type=int, default=400)
+    p.add_argument("--every", type=int, default=50, help="print every this many updates")
+    p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("smcrank", help="do SMC's weights rank its particles by what they really get? (real rollouts)")
     p.add_argument("runs", nargs="+", help="run directories with checkpoint.pt and config.json")
     p.add_argument("--states", type=int, default=100, help="real states per run (from one evaluation episode)")
@@ -1213,7 +1268,7 @@ def main(argv=None):
     p.add_argument("--extra", default="", help='flags for the planner, e.g. --extra "--smc_temp 2"')
     args = parser.parse_args(argv)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
-     "random": bench_random, "sweep": bench_sweep, "targets": bench_targets, "probe": bench_probe,
+     "random": bench_random, "sweep": bench_sweep, "targets": bench_targets, "probe": bench_probe, "noreward": bench_noreward,
      "wmfit": bench_wmfit, "acfit": bench_acfit, "planeval": bench_planeval,
      "smcrank": bench_smcrank}[args.command](args)
 

@@ -166,8 +166,8 @@ def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_sc
     NOTE (not in the paper): with div_cst_retnorm, L_div and L_cst are divided by S as well. Eq. 5 adds
     them to the raw V^lambda at weight 1; dividing V^lambda alone by S (S grows from 1 to 10-65 over a
     50K run) raises their weight against the return S-fold. Dividing the whole bracket by S keeps
-    Eq. 5's 1 : 1 ratio between L_div, L_cst and V^lambda, whatever the task's reward scale. An
-    option, off in both presets: it lifts walker_stand and lowers reacher_easy (config.py, at the flag).
+    Eq. 5's 1 : 1 ratio between L_div, L_cst and V^lambda, whatever the task's reward scale. On in the
+    tiny preset, off in the paper preset (config.py, at the flag, has the measurements).
     """
     # BEGIN ASSIGNMENT actor_loss
     adv = ret / scale
@@ -260,6 +260,10 @@ class ReturnNorm(nn.Module):
         self.lo.mul_(self.decay).add_((1 - self.decay) * q[0])
         self.hi.mul_(self.decay).add_((1 - self.decay) * q[1])
         # END ASSIGNMENT actor_loss
+
+    def spread(self):
+        """hi - lo, the EMA estimate of P95 - P5 (0 until the returns differ)."""
+        return self.hi - self.lo
 
     def scale(self):
         """S = max(1, hi - lo): returns that spread less than 1 are not scaled up."""
@@ -626,8 +630,15 @@ class Focus(nn.Module):
         weight = imagination_weights(traj["cont"], cfg.gamma)                  # [H, N]
         self.retnorm.update(ret)
         S = self.retnorm.scale()
-        loss_actor = actor_loss(ret, S, entropy, weight, traj["div"], traj["cst"], cfg.eta, cfg.div_scale,
-                                cfg.cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None,
+        div_scale, cst_scale = cfg.div_scale, cfg.cst_scale
+        if cfg.div_cst_gate:
+            # NOTE (not in the paper): L_div and L_cst weighted by min(1, P95 - P5) of the returns, so that they
+            # cannot act alone while every return is 0 (before the first reward), where L_div saturates
+            # pi_phi2's tanh mean at the edge of the box (`bench.py noreward`; the NOTE at the flag in config.py)
+            gate = self.retnorm.spread().clamp(0.0, 1.0)
+            div_scale, cst_scale = div_scale * gate, cst_scale * gate
+        loss_actor = actor_loss(ret, S, entropy, weight, traj["div"], traj["cst"], cfg.eta, div_scale,
+                                cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None,
                                 div_cst_retnorm=cfg.div_cst_retnorm)
         self.actor_opt.zero_grad(set_to_none=True)
         loss_actor.backward()
@@ -679,6 +690,9 @@ class Focus(nn.Module):
             "action_std": traj["action_std"].item(), "imag_value": traj["value"].mean().item(),
             # the std at the real states imagination starts from: the std the agent acts with
             "action_std_start": traj["first"]["std"].detach().mean().item(),
+            # and how far its mean sits towards the edge of the action box (tanh: |mean| -> 1 is saturated,
+            # where no gradient moves it any more)
+            "action_mean_abs_start": traj["first"]["mean"].detach().abs().mean().item(),
         }
         if repval is not None:
             metrics["repval_loss"] = repval.item()

@@ -249,8 +249,9 @@ def make_plots(logdir, unit_names, trace=None):
                     "value", logdir / "plots" / "value_calibration.png")
     plots.line_plot({"action std of pi_phi2, imagination": curve("action_std"),
                      "action std at real states (step 0)": curve("action_std_start"),
+                     "|action mean| at real states (tanh; 1 = saturated)": curve("action_mean_abs_start"),
                      "prompt density": curve("prompt_density")},
-                    "Policy: action std and share of control units selected", "env frames", "",
+                    "Policy: action std, |mean| and share of control units selected", "env frames", "",
                     logdir / "plots" / "policy.png")
     if trace and trace["prompt"]:
         prompt = torch.stack(trace["prompt"])                                   # [T, U] chosen prompts

@@ -2,7 +2,8 @@
 bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible;
 bench.py throughput: its FLOP count of an update; bench.py targets: the headline table from run logs;
 bench.py smcrank: the detour into the real env leaves the episode as it was, the recorded actions, values and
-rewards are SMC's, and its ranks give tied values their mean rank."""
+rewards are SMC's, and its ranks give tied values their mean rank; bench.py noreward: returns all 0, and
+what L_div does to the mean then."""
 
 import json
 import math
@@ -330,3 +331,19 @@ def test_smcrank_ranks_give_ties_their_mean_rank():
     rho = torch.corrcoef(torch.stack([bench._ranks(ties), bench._ranks(torch.tensor([0.0, 0.0, 1.0, 1.0]))]))[0, 1]
     assert rho.item() == pytest.approx(1.0)
     assert math.isnan(bench._median_defined([float("nan")])[0]) and bench._median_defined([float("nan"), 0.5]) == (0.5, 1)
+
+
+def test_noreward_runs_with_every_return_zero_and_sees_l_div_move_the_mean(capsys):
+    """bench.py noreward: on an untrained world model every imagined return is 0 (it asserts so), so what
+    moves pi_phi2 is L_div, L_cst and the entropy alone. Measured on finger_spin's sizes (results/sweep.md):
+    with L_div, L_cst the |tanh mean| at the real states climbs towards the edge of the box; without them it
+    stays where it started."""
+    bench.main(["noreward", "--task", "finger_spin", "--updates", "30", "--every", "30",
+                "--sets", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_div_cst"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    focus, plain = out["sets"]["focus_tr64_retnorm_s64"], out["sets"]["focus_tr64_retnorm_s64_no_div_cst"]
+    assert [t["update"] for t in focus] == [0, 30] and focus[0] == plain[0]   # the same start
+    for t in focus + plain:
+        assert 0.0 <= t["mean_abs"] <= 1.0 and 0.1 <= t["std"] <= 1.0 and 0.0 <= t["density"] <= 1.0
+    grew = lambda trace: trace[-1]["mean_abs"] - trace[0]["mean_abs"]
+    assert grew(focus) > 0.1 and abs(grew(plain)) < 0.05, (focus, plain)

@@ -1739,3 +1739,36 @@ def test_repval_trains_the_critic_on_the_replay_and_leaves_the_actor_step_alone(
     assert m0["actor_loss"] == m1["actor_loss"]
     assert any(not torch.equal(v, critic1[k]) for k, v in critic0.items())
     assert math.isfinite(m1["repval_loss"]) and m1["critic_loss"] > m0["critic_loss"]
+
+
+def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_do():
+    """--div_cst_gate weighs L_div, L_cst by min(1, P95 - P5) of the returns (ReturnNorm's EMAs): with every
+    return 0 (an untrained world model's zero-initialised heads; 0 to about 1e-7, so the gate is about 1e-9)
+    one update equals the update with div_scale = cst_scale = 0 to float rounding, where without the gate L_div
+    moves the policy; with a spread of 1 or more it equals the update without the gate, bit for bit."""
+    import bench
+    from config import Config
+
+    def one_update(spread=None, **flags):
+        torch.manual_seed(0)
+        cfg = Config(imag_starts=16, **flags)
+        wm, agent = bench.build(cfg, (5,), 3)
+        if spread is not None:   # returns that have spread: the EMAs as a run would have them
+            agent.retnorm.lo.fill_(-spread / 2)
+            agent.retnorm.hi.fill_(spread / 2)
+        g = torch.Generator().manual_seed(0)
+        batch = bench.fake_replay((5,), 3, episodes=1, length=64).sample(2, 8, g)
+        with torch.no_grad():
+            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
+        m = agent.update(wm, post, g)
+        return m, [p.detach().clone() for p in agent.parameters()]
+
+    gated, p_gated = one_update(div_cst_gate=True)
+    off, p_off = one_update(div_scale=0.0, cst_scale=0.0)
+    plain, p_plain = one_update()
+    assert abs(gated["imag_return"]) < 1e-4 and gated["L_div"] != 0.0   # returns 0, L_div itself is not
+    gap = lambda ps, qs: max((a - b).abs().max().item() for a, b in zip(ps, qs))
+    assert gap(p_gated, p_off) < 1e-7 < 1e-5 < gap(p_gated, p_plain)   # without the gate L_div moves the policy
+    spread_gated, p_sg = one_update(spread=2.0, div_cst_gate=True)
+    spread_plain, p_sp = one_update(spread=2.0)
+    assert all(torch.equal(a, b) for a, b in zip(p_sg, p_sp)) and spread_gated["actor_loss"] == spread_plain["actor_loss"]

@@ -60,8 +60,10 @@ def test_run_writes_every_output(finished_run):
     assert trained, "no update was logged"
     for key in ("step", "env_steps", "wall_s", "fps", "wm_loss", "wm_recon", "actor_loss", "critic_loss",
                 "L_div", "L_cst", "prompt_density", "ms_wm_update", "ms_ac_update", "updates_per_s",
-                "action_std", "imag_value", "return_scale", "imag_return"):
+                "action_std", "imag_value", "return_scale", "imag_return", "action_std_start", "action_mean_abs_start"):
         assert key in trained[-1], key
+    # |tanh mean| of the policy at the real states, and its std in DreamerV3's [0.1, 1]
+    assert all(0.0 <= r["action_mean_abs_start"] <= 1.0 and 0.1 <= r["action_std_start"] <= 1.0 for r in trained)
     # value calibration from the episodes the agent acted in (not the random prefill)
     acted = [r for r in rows if "calib_value" in r]
     assert acted and all(math.isfinite(r["calib_value"]) and r["calib_return"] >= 0 for r in acted)
