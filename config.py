@@ -167,8 +167,9 @@ class Config:
     # weights that all prompts share) drives pi_phi2's tanh mean to the edge of the action box: |mean| 0.27 ->
     # 0.96 in 100 updates of an untrained world model at finger_spin's sizes, 0.26 without L_div and L_cst
     # (`python bench.py noreward`). Saturated, the policy pushes one corner of the box at every state and its
-    # tanh passes almost no gradient: on finger_spin (sparse reward, not tuned on) FOCUS seed 0 never found
-    # the reward in 50K frames, the flat variant after 4 episodes (results/sweep.md). With div_cst_gate, L_div
+    # tanh passes almost no gradient: on finger_spin (sparse reward, not tuned on) FOCUS seed 0 saw a reward in 2
+    # of its first 37 episodes and scored 0 at 50K, the flat variant saw one from its 4th and scored 329
+    # (results/sweep.md). With div_cst_gate, L_div
     # and L_cst are weighted by min(1, P95 - P5) of the returns (ReturnNorm's EMAs): 0 while no return differs
     # from another, 1 (Eq. 5's weight) once they spread by at least 1. An option, off: measured on finger_spin only.
     div_cst_gate: bool = field(default=False, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
