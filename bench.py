@@ -423,6 +423,7 @@ TARGET_ROWS = [
     ("flat, train_ratio 32, 128 starts, --critic_lr 1e-3", "flat_critic1e3"),
     ("FOCUS, defaults (train_ratio 64, 64 starts, / S)", "focus_tr64_retnorm_s64"),
     ("FOCUS, defaults, trained without planning", "focus_tr64_retnorm_s64_no_planning"),
+    ("FOCUS, defaults, --div_cst_gate true", "focus_tr64_retnorm_s64_gate"),
     ("FOCUS, train_ratio 64, 128 starts, / S", "focus_tr64_retnorm"),
     ("FOCUS, train_ratio 64, 128 starts", "focus_tr64"),
     ("FOCUS, train_ratio 32, 128 starts (the previous defaults)", "focus_wm1e3"),
@@ -434,6 +435,7 @@ TARGET_ROWS = [
 TARGET_RATIOS = [
     ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
     ("FOCUS with planning / without, defaults", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS / flat, defaults with --div_cst_gate true", "focus_tr64_retnorm_s64_gate", "flat_tr64_s64", 0.95),
     ("FOCUS / flat, train_ratio 64, 128 starts (FOCUS / S)", "focus_tr64_retnorm", "flat_tr64", 0.95),
     ("FOCUS / flat, train_ratio 64, 128 starts", "focus_tr64", "flat_tr64", 0.95),
     ("FOCUS / flat, the previous defaults", "focus_wm1e3", "flat_wm1e3", 0.95),
