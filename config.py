@@ -169,9 +169,10 @@ class Config:
     # (`python bench.py noreward`). Saturated, the policy pushes one corner of the box at every state and its
     # tanh passes almost no gradient: on finger_spin (sparse reward, not tuned on) FOCUS seed 0 saw a reward in 2
     # of its first 37 episodes and scored 0 at 50K, the flat variant saw one from its 4th and scored 329
-    # (results/sweep.md). With div_cst_gate, L_div
-    # and L_cst are weighted by min(1, P95 - P5) of the returns (ReturnNorm's EMAs): 0 while no return differs
-    # from another, 1 (Eq. 5's weight) once they spread by at least 1. An option, off: measured on finger_spin only.
+    # (results/sweep.md). With div_cst_gate, L_div and L_cst are weighted by min(1, P95 - P5) of the returns
+    # (ReturnNorm's EMAs): 0 while no return differs from another, 1 (Eq. 5's weight) once they spread by at
+    # least 1. On finger_spin (3 seeds): 340.3 +- 72.1 against 229.3 +- 174.3 at the defaults (flat 365.4 +- 53.0).
+    # An option, off: not run on the other tasks.
     div_cst_gate: bool = field(default=False, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
