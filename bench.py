@@ -947,9 +947,9 @@ def bench_noreward(args):
     """Actor-critic updates on one batch of posterior states of an untrained world model, whose reward and
     critic heads are zero-initialised (as DreamerV3's): every imagined reward, value and return is 0 (to float
     rounding: the mean of a uniform two-hot over symmetric bins), as in a sparse-reward task before the first
-    reward. The actor loss is then L_div + L_cst - eta * H alone
-    (Eq. 5 with V^lambda = 0), and this prints what it does to pi_phi2's |mean| (tanh: 1 = saturated) and std
-    at the real states and to the prompts' density, every --every updates, for each flag set."""
+    reward. The actor loss is then L_div + L_cst - eta * H alone (Eq. 5 with V^lambda = 0), and this prints what
+    it does to pi_phi2's |mean| (tanh: 1 = saturated) and std at the real states and to the prompts' density,
+    every --every updates, for each flag set."""
     from config import parse_args
     env = envs.make_env(args.task)
     obs_shape, action_dim = env.obs_shape, env.action_dim
