@@ -381,12 +381,13 @@ SWEEP_SETS = {
     "flat_tr64_s64": ["--preference", "off", "--train_ratio", "64", "--imag_starts", "64"],
     "focus_tr64_retnorm_s64": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64"],
     # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?
+    "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
+                                           "--imag_starts", "64"],
+    # L_div and L_cst off until the returns spread (finger_spin), and off altogether (bench.py noreward)
     "focus_tr64_retnorm_s64_gate": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
                                     "--div_cst_gate", "true"],
     "focus_tr64_retnorm_s64_no_div_cst": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
                                           "--div_scale", "0", "--cst_scale", "0"],
-    "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
-                                           "--imag_starts", "64"],
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight
@@ -956,6 +957,7 @@ def bench_noreward(args):
     env.close()
     print(f"{args.task} sizes (obs {obs_shape}, {action_dim} action dims), untrained world model: reward = value = 0; "
           f"|mean| / std / prompt density of pi_phi2 at the real states, per update")
+    cell = lambda t: f"{t['mean_abs']:.2f} / {t['std']:.2f}" + (f" / {t['density']:.2f}" if t["density"] is not None else "")
     rows = {}
     for name in args.sets:
         cfg, _ = parse_args(["--task", args.task, *SWEEP_SETS[name], "--device", "cpu"])
@@ -973,7 +975,6 @@ def bench_noreward(args):
                 trace.append({"update": i, "mean_abs": m["action_mean_abs_start"], "std": m["action_std_start"],
                               "density": m.get("prompt_density")})
         rows[name] = trace
-        cell = lambda t: f"{t['mean_abs']:.2f} / {t['std']:.2f}" + (f" / {t['density']:.2f}" if t["density"] is not None else "")
         print(f"{name}: " + "   ".join(f"{t['update']}: {cell(t)}" for t in trace), flush=True)
     print(json.dumps({"task": args.task, "updates": args.updates, "sets": rows}))
 

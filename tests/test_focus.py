@@ -1746,21 +1746,18 @@ def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_
     return 0 (an untrained world model's zero-initialised heads; 0 to about 1e-7, so the gate is about 1e-9)
     one update equals the update with div_scale = cst_scale = 0 to float rounding, where without the gate L_div
     moves the policy; with a spread of 1 or more it equals the update without the gate, bit for bit."""
-    import bench
-    from config import Config
-
     def one_update(spread=None, **flags):
+        cfg = small_cfg(**flags)
         torch.manual_seed(0)
-        cfg = Config(imag_starts=16, **flags)
-        wm, agent = bench.build(cfg, (5,), 3)
+        wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+        agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
         if spread is not None:   # returns that have spread: the EMAs as a run would have them
             agent.retnorm.lo.fill_(-spread / 2)
             agent.retnorm.hi.fill_(spread / 2)
-        g = torch.Generator().manual_seed(0)
-        batch = bench.fake_replay((5,), 3, episodes=1, length=64).sample(2, 8, g)
+        batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
         with torch.no_grad():
-            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
-        m = agent.update(wm, post, g)
+            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
+        m = agent.update(wm, post, torch.Generator().manual_seed(0))
         return m, [p.detach().clone() for p in agent.parameters()]
 
     gated, p_gated = one_update(div_cst_gate=True)
