@@ -55,6 +55,14 @@ def build(cfg, obs_shape, action_dim, device="cpu"):
     return wm, agent
 
 
+def posterior_states(wm, batch, generator):
+    """The filter's posterior states s_t of a replayed [B, T] batch, without gradients: what a world-model
+    update hands to the actor-critic update as its start states, for the commands below that only read them."""
+    with torch.no_grad():
+        post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=generator)
+    return post
+
+
 def median_ms(fn, calls, warmup=3):
     for _ in range(warmup):
         fn()
@@ -660,8 +668,7 @@ def bench_probe(args):
         cfg, wm, agent, replay = load_run(run)
         g = torch.Generator().manual_seed(args.seed)
         batch = replay.sample(cfg.batch_size, cfg.batch_length, g)
-        with torch.no_grad():
-            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
+        post = posterior_states(wm, batch, g)
         start = {k: v.flatten(0, 1) for k, v in post.items()}
         stds, last, policy = [], {"feat": None}, agent.policy
         def recording_policy(feat, u):                       # records the std of every imagination step
@@ -774,8 +781,8 @@ def world_model_report(wm, batch, generator):
     prior steps after a posterior state (replayed actions), and per observation dimension the
     reconstruction RMSE against that dimension's std (symlog space; a ratio near 1 = not represented)."""
     from world_model import symlog
+    post = posterior_states(wm, batch, generator)
     with torch.no_grad():
-        post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=generator)
         feat, r = wm.rssm.feat(post), batch["reward"]
         pred = wm.reward.mean(feat)
         low, high = r <= r.min() + 1e-3, r >= r.max() - 1e-3
@@ -854,8 +861,7 @@ def fit_actor_critic(cfg, wm, replay, env, updates, seed, progress=False):
     history = []
     for _ in tqdm(range(updates), desc=f"acfit seed {seed}", disable=not progress, leave=False):
         batch = replay.sample(cfg.batch_size, cfg.batch_length, gens["cpu"])
-        with torch.no_grad():   # posterior states of the batch, as a world-model update would give them
-            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=gens["model"])
+        post = posterior_states(wm, batch, gens["model"])
         history.append(agent.update(wm, post, gens["model"], replay=batch))
     return agent, history
 
@@ -965,8 +971,7 @@ def bench_noreward(args):
         wm, agent = build(cfg, obs_shape, action_dim)
         g = torch.Generator().manual_seed(args.seed)
         batch = fake_replay(obs_shape, action_dim).sample(cfg.batch_size, cfg.batch_length, g)
-        with torch.no_grad():
-            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"], generator=g)
+        post = posterior_states(wm, batch, g)
         trace = []
         for i in range(args.updates + 1):
             m = agent.update(wm, post, g)
