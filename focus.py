@@ -694,6 +694,8 @@ class Focus(nn.Module):
             # where no gradient moves it any more)
             "action_mean_abs_start": traj["first"]["mean"].detach().abs().mean().item(),
         }
+        if cfg.div_cst_gate:   # the weight the gate gave L_div and L_cst (1: open, as Eq. 5)
+            metrics["div_cst_gate"] = gate.item()
         if repval is not None:
             metrics["repval_loss"] = repval.item()
             metrics["replay_return"] = (rep_ret * rep_weight).sum().item() / max(rep_weight.sum().item(), 1.0)

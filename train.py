@@ -247,10 +247,13 @@ def make_plots(logdir, unit_names, trace=None):
     plots.line_plot(calibration,
                     "Value calibration (first 100 decisions of each training episode)", "env frames",
                     "value", logdir / "plots" / "value_calibration.png")
-    plots.line_plot({"action std of pi_phi2, imagination": curve("action_std"),
-                     "action std at real states (step 0)": curve("action_std_start"),
-                     "|action mean| at real states (tanh; 1 = saturated)": curve("action_mean_abs_start"),
-                     "prompt density": curve("prompt_density")},
+    policy = {"action std of pi_phi2, imagination": curve("action_std"),
+              "action std at real states (step 0)": curve("action_std_start"),
+              "|action mean| at real states (tanh; 1 = saturated)": curve("action_mean_abs_start"),
+              "prompt density": curve("prompt_density")}
+    if any("div_cst_gate" in r for r in rows):   # --div_cst_gate: the weight it gave L_div and L_cst
+        policy["weight of L_div, L_cst (--div_cst_gate)"] = curve("div_cst_gate")
+    plots.line_plot(policy,
                     "Policy: action std, |mean| and share of control units selected", "env frames", "",
                     logdir / "plots" / "policy.png")
     if trace and trace["prompt"]:

@@ -1769,3 +1769,5 @@ def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_
     spread_gated, p_sg = one_update(spread=2.0, div_cst_gate=True)
     spread_plain, p_sp = one_update(spread=2.0)
     assert all(torch.equal(a, b) for a, b in zip(p_sg, p_sp)) and spread_gated["actor_loss"] == spread_plain["actor_loss"]
+    # the metric says what the gate gave: about 0 with every return 0, 1 once they spread (absent without the gate)
+    assert gated["div_cst_gate"] < 1e-6 and spread_gated["div_cst_gate"] == 1.0 and "div_cst_gate" not in plain
