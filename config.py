@@ -174,7 +174,7 @@ class Config:
     # least 1. On finger_spin (3 seeds): 340.3 +- 72.1 against 229.3 +- 174.3 at the defaults (flat 365.4 +- 53.0).
     # Where rewards come early it is open within the first 60-310 updates and changes nothing resolved: walker_stand
     # 451.5 +- 112.0 against 575.9 +- 84.2 over 5 seeds (lower than the same seed on 3 of 3), reacher_easy 568.9 +-
-    # 293.8 against 470.4 +- 151.3, cartpole_balance (2 seeds) 521.7 against 571.2. An option, off.
+    # 293.8 against 470.4 +- 151.3, cartpole_balance 519.3 +- 102.8 against 571.2 +- 88.9. An option, off.
     div_cst_gate: bool = field(default=False, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
