@@ -996,12 +996,24 @@ class _Recorder:
     that Acting logs)."""
 
     def __init__(self, fn):
-        self.fn, self.calls = fn, []
+        self.fn, self.calls, self.args = fn, [], []
 
     def __call__(self, *args, **kwargs):
         out = self.fn(*args, **kwargs)
         self.calls.append(out)
+        self.args.append(args)   # for sample_action: (mean, std, generator) of the call
         return out
+
+
+def drawn_vs_particles(actions, mean, std, index):
+    """Is the particle SMC draws a typical sample of its policy? Of its first action against all N_p
+    particles' first actions (actions [N_p, D], clipped to [-1, 1]; mean, std [N_p, D] of pi_phi2 at s_t):
+    the drawn one's value minus the particles' mean, for |a| (averaged over D), the share of its dimensions
+    at the edge of the box (|a| = 1) and z^2 = ((a - mean) / std)^2 (averaged over D; 1 for an unclipped
+    Normal sample). 0, 0, 0 in expectation when the draw does not depend on the action."""
+    def stats(a, m, s):
+        return a.abs().mean(-1), (a.abs() >= 1.0).float().mean(-1), (((a - m) / s) ** 2).mean(-1)
+    return tuple((x[index] - x.mean()).item() for x in stats(actions, mean, std))
 
 
 def _snapshot(env):
@@ -1109,14 +1121,21 @@ def bench_smcrank(args):
     Which part of log w carries the ranking: log w = (sum_h r_h) + (sum_h gamma v(s_{h+1}) - v(s_h)). The
     last three columns rank each part alone, imagined against real (the median over the states where both
     sides vary, their number in brackets): the reward model's sum over the L steps, the critic's part, and
-    the imagined first step's own advantage against the real one."""
+    the imagined first step's own advantage against the real one.
+
+    Is the executed action a typical sample of the policy (the last three columns, over every decision of
+    the episode, +- their standard error): the drawn particle's first action minus the mean of all N_p
+    first actions, in |a|, in the share of dimensions at the edge of the box and in z^2 under pi_phi2
+    (`drawn_vs_particles`). A draw that picked, say, bolder actions would show here even where the ranking
+    columns say nothing."""
     import planner as planner_module
     from config import parse_args
     from train import Acting, env_options
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
           "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std | "
-          "rewards alone: rank corr. | critic's part alone: rank corr. | imagined vs real first step: rank corr. |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "rewards alone: rank corr. | critic's part alone: rank corr. | imagined vs real first step: rank corr. | "
+          "executed - all particles: abs(a) | the same: share at the edge | the same: z^2 |")
+    print("| --- " * 17 + "|")
     rows = {}
     for run in args.runs:
         cfg, _ = parse_args(["--eval", run, "--planner", "smc", *shlex.split(args.extra), "--device", "cpu"])
@@ -1136,7 +1155,7 @@ def bench_smcrank(args):
         # in reward units: the planner's log w times the divisor it applied (--smc_temp, --smc_retnorm)
         divisor = lambda: cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0)
         m = {k: [] for k in ("corr", "gain", "best", "std", "optimism", "ess", "corr_first", "gain_first", "std_first",
-                             "corr_rewards", "corr_critic", "corr_first_alone")}
+                             "corr_rewards", "corr_critic", "corr_first_alone", "drawn_abs", "drawn_edge", "drawn_z2")}
         obs, done, t, ret = env.reset(), False, 0, 0.0
         acting.reset()
         planner_module.sample_action = recorder
@@ -1144,7 +1163,13 @@ def bench_smcrank(args):
             while not done:
                 for rec in (recorder, value_rec, reward_rec):
                     rec.calls.clear()
+                    if rec is recorder:
+                        rec.args.clear()
                 action, info = acting(obs, generator)
+                # at every decision: the executed first action against all N_p particles' first actions
+                for key, x in zip(("drawn_abs", "drawn_edge", "drawn_z2"), drawn_vs_particles(
+                        recorder.calls[0], *recorder.args[0][:2], int(info["index"]))):
+                    m[key].append(x)
                 if t % args.every == 0 and len(m["corr"]) < args.states:
                     # the planner's own parts of log w: v(s_0), then v(s_1) .. v(s_L) [L+1, N_p] and r_0 .. r_{L-1}
                     # [L, N_p] (taken before the real rollouts, which call the critic too)
@@ -1188,11 +1213,14 @@ def bench_smcrank(args):
             "real_first_std": statistics.fmean(m["std_first"]), "episode_return": ret}
         for key in ("corr_rewards", "corr_critic", "corr_first_alone"):
             r[f"rank_{key}_median"], r[f"rank_{key}_states"] = _median_defined(m[key])
+        for key in ("drawn_abs", "drawn_edge", "drawn_z2"):   # over all decisions of the episode
+            r[key], r[f"{key}_sem"] = statistics.fmean(m[key]), statistics.stdev(m[key]) / math.sqrt(len(m[key]))
+        drawn = " | ".join(f"{r[key]:+.3f} +- {r[f'{key}_sem']:.3f}" for key in ("drawn_abs", "drawn_edge", "drawn_z2"))
         parts = " | ".join(f"{r[f'rank_{key}_median']:.2f} ({r[f'rank_{key}_states']})"
                            for key in ("corr_rewards", "corr_critic", "corr_first_alone"))
         print(f"| {run} | {n} | {r['rank_corr_median']:.2f} | {r['gain_draw']:.2f} +- {r['gain_draw_sem']:.2f} | "
               f"{r['gain_best']:.2f} | {r['real_std']:.2f} | {r['imagined_minus_real']:.2f} | {r['ess_median']:.1f} | "
-              f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} | {parts} |",
+              f"{r['rank_corr_first_median']:.2f} | {r['gain_draw_first']:.3f} | {r['real_first_std']:.3f} | {parts} | {drawn} |",
               flush=True)
     print(json.dumps({"every": args.every, "extra": args.extra, "runs": rows}))
 

@@ -333,6 +333,23 @@ def test_smcrank_ranks_give_ties_their_mean_rank():
     assert math.isnan(bench._median_defined([float("nan")])[0]) and bench._median_defined([float("nan"), 0.5]) == (0.5, 1)
 
 
+def test_smcrank_compares_the_executed_action_with_all_particles():
+    """drawn_vs_particles, against the numbers written out by hand: particle 2 of three (|a| 1, 1; at the
+    edge in both dimensions; z^2 = 1 under a unit Normal) against the three particles' means."""
+    import torch
+    actions = torch.tensor([[0.5, -1.0], [0.2, 0.3], [1.0, 1.0]])
+    mean, std = torch.zeros(3, 2), torch.ones(3, 2)
+    d_abs, d_edge, d_z2 = bench.drawn_vs_particles(actions, mean, std, 2)
+    assert d_abs == pytest.approx(1.0 - (0.75 + 0.25 + 1.0) / 3)
+    assert d_edge == pytest.approx(1.0 - (0.5 + 0.0 + 1.0) / 3)
+    assert d_z2 == pytest.approx(1.0 - ((0.25 + 1.0) / 2 + (0.04 + 0.09) / 2 + 1.0) / 3)
+    # a draw that ignores the actions is level in expectation: the mean over every index is exactly 0
+    x = torch.randn(64, 6).clamp(-1, 1)
+    m, s = torch.randn(64, 6), torch.rand(64, 6) + 0.1
+    per_index = torch.tensor([bench.drawn_vs_particles(x, m, s, i) for i in range(64)])
+    assert per_index.mean(0).abs().max().item() < 1e-5
+
+
 def test_noreward_runs_with_every_return_zero_and_sees_l_div_move_the_mean(capsys):
     """bench.py noreward: on an untrained world model every imagined return is 0 (it asserts so), so what
     moves pi_phi2 is L_div, L_cst and the entropy alone. Measured on finger_spin's sizes (results/sweep.md):
