@@ -1011,9 +1011,12 @@ def drawn_vs_particles(actions, mean, std, index):
     the drawn one's value minus the particles' mean, for |a| (averaged over D), the share of its dimensions
     at the edge of the box (|a| = 1) and z^2 = ((a - mean) / std)^2 (averaged over D; 1 for an unclipped
     Normal sample). 0, 0, 0 in expectation when the draw does not depend on the action."""
-    def stats(a, m, s):
-        return a.abs().mean(-1), (a.abs() >= 1.0).float().mean(-1), (((a - m) / s) ** 2).mean(-1)
-    return tuple((x[index] - x.mean()).item() for x in stats(actions, mean, std))
+    return tuple((x[index] - x.mean()).item() for x in _action_stats(actions, mean, std))
+
+
+def _action_stats(a, mean, std):
+    """Per particle [N_p]: |a|, the share of dimensions at the edge of the box, z^2 (means over D)."""
+    return a.abs().mean(-1), (a.abs() >= 1.0).float().mean(-1), (((a - mean) / std) ** 2).mean(-1)
 
 
 def _snapshot(env):
@@ -1126,7 +1129,7 @@ def bench_smcrank(args):
     Is the executed action a typical sample of the policy (the last three columns, over every decision of
     the episode, +- their standard error): the drawn particle's first action minus the mean of all N_p
     first actions, in |a|, in the share of dimensions at the edge of the box and in z^2 under pi_phi2
-    (`drawn_vs_particles`). A draw that picked, say, bolder actions would show here even where the ranking
+    (`drawn_vs_particles`; the particles' own means are in the JSON line as all_abs, all_edge, all_z2). A draw that picked, say, bolder actions would show here even where the ranking
     columns say nothing."""
     import planner as planner_module
     from config import parse_args
@@ -1155,7 +1158,8 @@ def bench_smcrank(args):
         # in reward units: the planner's log w times the divisor it applied (--smc_temp, --smc_retnorm)
         divisor = lambda: cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0)
         m = {k: [] for k in ("corr", "gain", "best", "std", "optimism", "ess", "corr_first", "gain_first", "std_first",
-                             "corr_rewards", "corr_critic", "corr_first_alone", "drawn_abs", "drawn_edge", "drawn_z2")}
+                             "corr_rewards", "corr_critic", "corr_first_alone", "drawn_abs", "drawn_edge", "drawn_z2",
+                             "all_abs", "all_edge", "all_z2")}
         obs, done, t, ret = env.reset(), False, 0, 0.0
         acting.reset()
         planner_module.sample_action = recorder
@@ -1167,9 +1171,12 @@ def bench_smcrank(args):
                         rec.args.clear()
                 action, info = acting(obs, generator)
                 # at every decision: the executed first action against all N_p particles' first actions
-                for key, x in zip(("drawn_abs", "drawn_edge", "drawn_z2"), drawn_vs_particles(
-                        recorder.calls[0], *recorder.args[0][:2], int(info["index"]))):
+                first, (mean, std) = recorder.calls[0], recorder.args[0][:2]
+                for key, x in zip(("drawn_abs", "drawn_edge", "drawn_z2"),
+                                  drawn_vs_particles(first, mean, std, int(info["index"]))):
                     m[key].append(x)
+                for key, x in zip(("all_abs", "all_edge", "all_z2"), _action_stats(first, mean, std)):
+                    m[key].append(x.mean().item())   # the particles' own level, for scale
                 if t % args.every == 0 and len(m["corr"]) < args.states:
                     # the planner's own parts of log w: v(s_0), then v(s_1) .. v(s_L) [L+1, N_p] and r_0 .. r_{L-1}
                     # [L, N_p] (taken before the real rollouts, which call the critic too)
@@ -1215,6 +1222,8 @@ def bench_smcrank(args):
             r[f"rank_{key}_median"], r[f"rank_{key}_states"] = _median_defined(m[key])
         for key in ("drawn_abs", "drawn_edge", "drawn_z2"):   # over all decisions of the episode
             r[key], r[f"{key}_sem"] = statistics.fmean(m[key]), statistics.stdev(m[key]) / math.sqrt(len(m[key]))
+        for key in ("all_abs", "all_edge", "all_z2"):
+            r[key] = statistics.fmean(m[key])
         drawn = " | ".join(f"{r[key]:+.3f} +- {r[f'{key}_sem']:.3f}" for key in ("drawn_abs", "drawn_edge", "drawn_z2"))
         parts = " | ".join(f"{r[f'rank_{key}_median']:.2f} ({r[f'rank_{key}_states']})"
                            for key in ("corr_rewards", "corr_critic", "corr_first_alone"))
