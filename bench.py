@@ -993,7 +993,7 @@ class _Recorder:
     [N_p, D] action per planning step, so particle n's L actions are calls[h][n] (SMC without
     --smc_resample keeps its particles in place). For the agent's value and the world model's reward
     mean: v(s_0), then per step r_h and v(s_{h+1}), each [N_p] (plus the [1] value at the real state
-    that Acting logs)."""
+    that Acting logs). `args` keeps each call's positional arguments (sample_action's mean and std)."""
 
     def __init__(self, fn):
         self.fn, self.calls, self.args = fn, [], []
@@ -1129,8 +1129,8 @@ def bench_smcrank(args):
     Is the executed action a typical sample of the policy (the last three columns, over every decision of
     the episode, +- their standard error): the drawn particle's first action minus the mean of all N_p
     first actions, in |a|, in the share of dimensions at the edge of the box and in z^2 under pi_phi2
-    (`drawn_vs_particles`; the particles' own means are in the JSON line as all_abs, all_edge, all_z2). A draw that picked, say, bolder actions would show here even where the ranking
-    columns say nothing."""
+    (`drawn_vs_particles`; the particles' own means are in the JSON line as all_abs, all_edge, all_z2). A
+    draw that picked, say, bolder actions would show here even where the ranking columns say nothing."""
     import planner as planner_module
     from config import parse_args
     from train import Acting, env_options
@@ -1167,8 +1167,7 @@ def bench_smcrank(args):
             while not done:
                 for rec in (recorder, value_rec, reward_rec):
                     rec.calls.clear()
-                    if rec is recorder:
-                        rec.args.clear()
+                    rec.args.clear()
                 action, info = acting(obs, generator)
                 # at every decision: the executed first action against all N_p particles' first actions
                 first, (mean, std) = recorder.calls[0], recorder.args[0][:2]
