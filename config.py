@@ -160,7 +160,7 @@ class Config:
     # cartpole_balance 483.2 +- 77.1 against 498.5 +- 25.8, but reacher_easy 116.5 +- 56.7 against 214.1 +- 14.3
     # and cheetah_run (one seed) 98.6 against 199.6; at 64 with 128 starts 606.4 / 551.6 / 426.2 against 336.8 /
     # 523.3 / 488.4 without it (walker_stand's spread 181 -> 104). At the tiny defaults (64 with 64 starts) with
-    # it: 575.9 (5 seeds) / 571.2 / 470.4; not measured there without it.
+    # it: 575.9 / 602.8 / 362.9 (5 seeds each); not measured there without it.
     div_cst_retnorm: bool = field(default=True, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda); false = Eq. 5 beside the normalised return"})
     # NOTE (not in the paper): before the first reward every imagined return is 0, so Eq. 5's actor loss is
     # L_div + L_cst - eta * H alone, and L_div (a KL against the detached other prompt's policy, maximised through
@@ -173,8 +173,8 @@ class Config:
     # (ReturnNorm's EMAs): 0 while no return differs from another, 1 (Eq. 5's weight) once they spread by at
     # least 1. On finger_spin (3 seeds): 340.3 +- 72.1 against 229.3 +- 174.3 at the defaults (flat 365.4 +- 53.0).
     # Where rewards come early it is open within the first 60-310 updates and changes nothing resolved: walker_stand
-    # 451.5 +- 112.0 against 575.9 +- 84.2 over 5 seeds (lower than the same seed on 3 of 3), reacher_easy 568.9 +-
-    # 293.8 against 470.4 +- 151.3, cartpole_balance 519.3 +- 102.8 against 571.2 +- 88.9. An option, off.
+    # 451.5 +- 112.0 (3 seeds) against 575.9 +- 84.2 (5; lower than the same seed on 3 of 3), reacher_easy 568.9 +-
+    # 293.8 against 362.9 +- 176.5, cartpole_balance 519.3 +- 102.8 against 602.8 +- 85.8. An option, off.
     div_cst_gate: bool = field(default=False, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
