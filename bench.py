@@ -396,6 +396,10 @@ SWEEP_SETS = {
                                     "--div_cst_gate", "true"],
     "focus_tr64_retnorm_s64_no_div_cst": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
                                           "--div_scale", "0", "--cst_scale", "0"],
+    # SMC's log-weights divided by the actor's return scale S (--smc_retnorm): is the cost of training with SMC
+    # Eq. 6's raw-unit greediness, which grows with the critic's values over a run?
+    "focus_tr64_retnorm_s64_smcnorm": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
+                                       "--smc_retnorm", "true"],
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight
