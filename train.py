@@ -98,13 +98,22 @@ class EpisodeRecorder:
                      "is_first": [True], "cont": [1.0]}
         self.ret = 0.0
         self.values = []   # v(s_t) at the real states the agent acted from (none for random actions)
+        self.ess = []      # SMC's effective sample size at each of those decisions (none for other planners)
 
-    def add(self, obs, action, reward, discount, value=None):
+    def add(self, obs, action, reward, discount, value=None, ess=None):
         for k, v in zip(("obs", "action", "reward", "is_first", "cont"), (obs, action, reward, False, discount)):
             self.rows[k].append(v)
         self.ret += reward
         if value is not None:
             self.values.append(value)
+        if ess is not None:
+            self.ess.append(ess)
+
+    def planner_stats(self):
+        """How greedy SMC's draw was over the episode: the median effective sample size 1 / sum_n w_n^2
+        of its N_p particles' normalised weights (N_p = a uniform draw, i.e. the policy alone; 1 = one
+        particle takes all the weight). None when no decision reported one."""
+        return {"smc_ess": statistics.median(self.ess)} if self.ess else None
 
     def calibration(self, gamma, first=100):
         """Value calibration: the critic's mean v(s_t) over the episode's first `first` decisions,
@@ -253,8 +262,12 @@ def make_plots(logdir, unit_names, trace=None):
               "prompt density": curve("prompt_density")}
     if any("div_cst_gate" in r for r in rows):   # --div_cst_gate: the weight it gave L_div and L_cst
         policy["weight of L_div, L_cst (--div_cst_gate)"] = curve("div_cst_gate")
+    if any("smc_ess" in r for r in rows):        # how greedy SMC's draw was: 1 = uniform (the policy alone)
+        n_p = config.load_config(logdir / "config.json").n_p
+        frames, ess = curve("smc_ess")
+        policy["SMC effective sample size / N_p (episode median)"] = (frames, [e / n_p for e in ess])
     plots.line_plot(policy,
-                    "Policy: action std, |mean| and share of control units selected", "env frames", "",
+                    "Policy: action std, |mean|, share of units selected; SMC's effective sample size", "env frames", "",
                     logdir / "plots" / "policy.png")
     if trace and trace["prompt"]:
         prompt = torch.stack(trace["prompt"])                                   # [T, U] chosen prompts
@@ -365,6 +378,7 @@ def train(cfg, resume=False):
     metrics_file = open(logdir / "metrics.jsonl", "a")
     history, episode_returns, latest = [], [], None   # metrics since the last log line; the newest update
     calibration = []                                  # value calibration of the episodes since then
+    planner_stats = []                                # SMC's effective sample size in those episodes
     safe = dict(counters)            # counters as of the last finished episode (what a checkpoint keeps)
     session_start, start_steps = time.time(), counters["env_steps"]
     start_wall = session_start - counters["wall_s"]     # wall_s counts over resumes
@@ -391,10 +405,12 @@ def train(cfg, resume=False):
             row["episode_return"] = sum(episode_returns) / len(episode_returns)
         if calibration:
             row.update(mean_metrics(calibration))
+        if planner_stats:
+            row.update(mean_metrics(planner_stats))
         row.update(extra or {})
         metrics_file.write(json.dumps(row) + "\n")
         metrics_file.flush()
-        history.clear(), episode_returns.clear(), calibration.clear()
+        history.clear(), episode_returns.clear(), calibration.clear(), planner_stats.clear()
         # the next periodic line at the next multiple of log_every (not log_every after this line, which
         # would drift the grid by every evaluation line and by the first line's frame 2)
         counters["next_log"] = (counters["env_steps"] // cfg.log_every + 1) * cfg.log_every
@@ -412,6 +428,8 @@ def train(cfg, resume=False):
         calib = rec.calibration(cfg.gamma)
         if calib:
             calibration.append(calib)
+        if rec.planner_stats():
+            planner_stats.append(rec.planner_stats())
         bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
                         "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
 
@@ -438,14 +456,15 @@ def train(cfg, resume=False):
         rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
         while counters["env_steps"] < cfg.steps:
             # ---- lines 20-33: act (random actions during prefill, line 1) ----
-            value = None
+            value = ess = None
             if use_planner:
                 action, act_info = acting(obs, generators["model"])
                 value = act_info["value"]
+                ess = act_info["ess"].item() if "ess" in act_info else None
             else:
                 action = torch.rand(env.action_dim, generator=generators["cpu"]) * 2 - 1
             obs, reward, done, info = env.step(action)
-            rec.add(obs, action, reward, info["discount"], value)
+            rec.add(obs, action, reward, info["discount"], value, ess)
             counters["env_steps"] += cfg.action_repeat
             bar.update(cfg.action_repeat)
 

@@ -67,6 +67,9 @@ def test_run_writes_every_output(finished_run):
     # value calibration from the episodes the agent acted in (not the random prefill)
     acted = [r for r in rows if "calib_value" in r]
     assert acted and all(math.isfinite(r["calib_value"]) and r["calib_return"] >= 0 for r in acted)
+    # SMC's effective sample size, logged with the acted episodes: between 1 and N_p particles
+    assert all(1.0 <= r["smc_ess"] <= cfg.n_p for r in acted) and not any("smc_ess" in r and "calib_value" not in r
+                                                                            for r in rows)
     assert any("eval_return_mean" in r and "eval_return_std" in r for r in rows)
     # an episode that ends on a logging frame is in that frame's line, not in a second line at the
     # same frame count (which drew a vertical step in the plots)
@@ -92,6 +95,17 @@ def test_run_writes_every_output(finished_run):
 def test_updates_follow_train_ratio(finished_run):
     # 200 trained frames x train_ratio 16 / (B*T = 32) = 100 updates
     assert metrics(finished_run)[-1]["step"] == 100
+
+
+def test_planner_stats_is_the_median_effective_sample_size_of_the_episode():
+    rec = train.EpisodeRecorder(torch.zeros(3), 2)
+    for ess in (64.0, 2.0, 5.0, 9.0):
+        rec.add(torch.zeros(3), torch.zeros(2), 0.0, 1.0, 0.0, ess)
+    assert rec.planner_stats() == {"smc_ess": 7.0}
+    # decisions without an SMC draw (the policy, CEM, MPPI; random prefill actions) report nothing
+    rec = train.EpisodeRecorder(torch.zeros(3), 2)
+    rec.add(torch.zeros(3), torch.zeros(2), 0.0, 1.0, 0.0)
+    assert rec.planner_stats() is None
 
 
 @pytest.mark.end_to_end
@@ -233,6 +247,9 @@ def test_each_ablation_flag_runs(tmp_path, flags):
     d = run(tmp_path, "--steps", "200", "--prefill", "100", "--eval_every", "100000", *flags)
     assert metrics(d)[-1]["env_steps"] == 200
     assert any("wm_loss" in r for r in metrics(d))
+    # only SMC draws among weighted particles: the other planners log no effective sample size
+    smc = "--planner" not in flags
+    assert any("smc_ess" in r for r in metrics(d)) == smc
 
 
 def test_joint_units_on_humanoid(tmp_path):
