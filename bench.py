@@ -400,6 +400,11 @@ SWEEP_SETS = {
     # Eq. 6's raw-unit greediness, which grows with the critic's values over a run?
     "focus_tr64_retnorm_s64_smcnorm": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
                                        "--smc_retnorm", "true"],
+    # the control: SMC with an infinite temperature draws its particle uniformly, so the executed action is a sample
+    # of the policy, as without planning, while everything else of SMC (its computations, the random numbers it
+    # consumes) stays: does training with it cost as with Eq. 6's draw?
+    "focus_tr64_retnorm_s64_smc_uniform": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
+                                           "--smc_temp", "1e9"],
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight
