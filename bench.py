@@ -442,6 +442,8 @@ TARGET_ROWS = [
     ("FOCUS, defaults (train_ratio 64, 64 starts, / S)", "focus_tr64_retnorm_s64"),
     ("FOCUS, defaults, trained without planning", "focus_tr64_retnorm_s64_no_planning"),
     ("FOCUS, defaults, --div_cst_gate true", "focus_tr64_retnorm_s64_gate"),
+    ("FOCUS, defaults, SMC's log w / S (--smc_retnorm true)", "focus_tr64_retnorm_s64_smcnorm"),
+    ("FOCUS, defaults, SMC drawing uniformly (--smc_temp 1e9)", "focus_tr64_retnorm_s64_smc_uniform"),
     ("FOCUS, train_ratio 64, 128 starts, / S", "focus_tr64_retnorm"),
     ("FOCUS, train_ratio 64, 128 starts", "focus_tr64"),
     ("FOCUS, train_ratio 32, 128 starts (the previous defaults)", "focus_wm1e3"),
@@ -453,6 +455,9 @@ TARGET_ROWS = [
 TARGET_RATIOS = [
     ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
     ("FOCUS with planning / without, defaults", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS trained with SMC's log w / S, / without planning", "focus_tr64_retnorm_s64_smcnorm", "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS trained with SMC drawing uniformly, / without planning", "focus_tr64_retnorm_s64_smc_uniform",
+     "focus_tr64_retnorm_s64_no_planning", 1.0),
     ("FOCUS / flat, defaults with --div_cst_gate true", "focus_tr64_retnorm_s64_gate", "flat_tr64_s64", 0.95),
     ("FOCUS / flat, train_ratio 64, 128 starts (FOCUS / S)", "focus_tr64_retnorm", "flat_tr64", 0.95),
     ("FOCUS / flat, train_ratio 64, 128 starts", "focus_tr64", "flat_tr64", 0.95),
