@@ -489,3 +489,20 @@ def test_smc_high_temperature_draws_particles_uniformly():
         counts[int(plan.act(state0(D2), gen)[1]["index"])] += 1
     p = 1 / len(PROMPTS)
     assert all(abs(c / M - p) < 4 * math.sqrt(p * (1 - p) / M) for c in counts), counts
+
+
+@pytest.mark.smc_planning
+def test_smc_uniform_draw_executes_a_sample_of_the_policy():
+    """With an infinite temperature the draw ignores the weights, so the executed first action is one of N_p
+    samples of pi_phi2 at prompts of pi_phi1, picked at random: distributed as the policy's own action
+    (the control run `focus_tr64_retnorm_s64_smc_uniform` of bench.py rests on this)."""
+    cfg, wm, agent, state = real_models(smc_temp=1e9)
+    smc, policy, gen, M = SMCPlanner(wm, agent, cfg), PolicyPlanner(wm, agent, cfg), torch.Generator().manual_seed(0), 1500
+    a = torch.stack([smc.act(state, gen)[0] for _ in range(M)])             # [M, D]
+    b = torch.stack([policy.act(state, gen)[0] for _ in range(M)])
+    se = ((a.var(0) + b.var(0)) / M).sqrt()
+    assert ((a.mean(0) - b.mean(0)).abs() < 4 * se).all(), (a.mean(0), b.mean(0), se)
+    torch.testing.assert_close(a.std(0), b.std(0), rtol=0.1, atol=0)
+    # and with Eq. 6's own weights on these untrained models the draw does prefer some particles
+    _, info = SMCPlanner(wm, agent, dataclasses.replace(cfg, smc_temp=1.0)).act(state, gen)
+    assert info["ess"] < cfg.n_p - 0.5
