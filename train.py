@@ -209,7 +209,8 @@ def load_checkpoint(path, wm, agent, replay, generators):
         replay.load_state_dict(ckpt["replay"])
         torch.set_rng_state(ckpt["torch_rng"])
         for k, g in generators.items():
-            g.set_state(ckpt["generators"][k])
+            if k in ckpt["generators"]:   # checkpoints from before acting had a generator of its own lack "act"
+                g.set_state(ckpt["generators"][k])
         if "cuda_rng" in ckpt and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
         return ckpt["counters"]
@@ -346,8 +347,17 @@ def train(cfg, resume=False):
     logdir = Path(cfg.logdir)
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
+    # NOTE (not in the paper): acting draws from a generator of its own, so that the learner's random numbers
+    # (imagination starts, prompts, actions and latents in imagination) do not depend on the planner: SMC draws
+    # 64 prompts and 8 x 64 actions and latents per decision, the policy alone one prompt and one action, and
+    # with one shared generator a run with planning and one without imagined with different random numbers
+    # from their first acted step on. Three SMC runs of a reacher_easy seed that share the learner's stream
+    # (Eq. 6, log w / S, a uniform draw) ended close to one another and apart from the run without planning
+    # (results/sweep.md, "What in training with SMC costs?"); with its own generator a with / without pair
+    # differs only through the data it collects.
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
-                  "model": torch.Generator(device=device).manual_seed(cfg.seed + 1)}  # latents, prompts, actions
+                  "model": torch.Generator(device=device).manual_seed(cfg.seed + 1),  # the learner's imagination
+                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # the planner, evaluations
     env_kwargs = env_options(cfg)
     probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)   # sizes and unit names for build()
     try:
@@ -438,7 +448,7 @@ def train(cfg, resume=False):
         nonlocal safe, last_ckpt
         if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
             log_if_due()   # the training line first, so that its fps and updates_per_s leave out the evaluation
-            result = run_eval(cfg, wm, agent, generators["model"])
+            result = run_eval(cfg, wm, agent, generators["act"])
             while counters["next_eval"] <= counters["env_steps"]:
                 counters["next_eval"] += cfg.eval_every
             bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
@@ -458,7 +468,7 @@ def train(cfg, resume=False):
             # ---- lines 20-33: act (random actions during prefill, line 1) ----
             value = ess = None
             if use_planner:
-                action, act_info = acting(obs, generators["model"])
+                action, act_info = acting(obs, generators["act"])
                 value = act_info["value"]
                 ess = act_info["ess"].item() if "ess" in act_info else None
             else:
@@ -497,7 +507,7 @@ def train(cfg, resume=False):
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
         safe = dict(counters)
-        final = run_eval(cfg, wm, agent, generators["model"], record=True)
+        final = run_eval(cfg, wm, agent, generators["act"], record=True)
         trace = final.pop("trace")
         log(final)
         checkpoint()

@@ -97,6 +97,21 @@ def test_updates_follow_train_ratio(finished_run):
     assert metrics(finished_run)[-1]["step"] == 100
 
 
+def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp_path):
+    """Acting has a generator of its own (a NOTE in train.py): SMC's many draws per decision leave the learner's
+    stream where the policy alone leaves it, so that a with / without pair imagines with the same random numbers."""
+    ckpts = {}
+    for planner in ("smc", "policy"):
+        d = run(tmp_path, "--steps", "400", "--prefill", "200", "--planner", planner, name=planner)
+        ckpts[planner] = torch.load(d / "checkpoint.pt", weights_only=False)
+    smc, policy = ckpts["smc"], ckpts["policy"]
+    assert smc["counters"]["updates"] == policy["counters"]["updates"] > 0
+    assert torch.equal(smc["generators"]["model"], policy["generators"]["model"])   # imagination
+    assert torch.equal(smc["torch_rng"], policy["torch_rng"])                       # the world model's latents
+    assert torch.equal(smc["generators"]["cpu"], policy["generators"]["cpu"])       # replay windows
+    assert not torch.equal(smc["generators"]["act"], policy["generators"]["act"])   # what the planners drew
+
+
 def test_planner_stats_is_the_median_effective_sample_size_of_the_episode():
     rec = train.EpisodeRecorder(torch.zeros(3), 2)
     for ess in (64.0, 2.0, 5.0, 9.0):
