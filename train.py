@@ -351,10 +351,10 @@ def train(cfg, resume=False):
     # (imagination starts, prompts, actions and latents in imagination) do not depend on the planner: SMC draws
     # 64 prompts and 8 x 64 actions and latents per decision, the policy alone one prompt and one action, and
     # with one shared generator a run with planning and one without imagined with different random numbers
-    # from their first acted step on. Three SMC runs of a reacher_easy seed that share the learner's stream
-    # (Eq. 6, log w / S, a uniform draw) ended close to one another and apart from the run without planning
-    # (results/sweep.md, "What in training with SMC costs?"); with its own generator a with / without pair
-    # differs only through the data it collects.
+    # from their first acted step on. With its own generator a with / without pair differs only through the
+    # data it collects. It changes no distribution: SMC with a uniform draw, which executes a sample of the
+    # policy, ended 272-811 on reacher_easy seeds 0-3 with the shared generator, about the spread of runs
+    # without planning (results/sweep.md, "What in training with SMC costs?").
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1),  # the learner's imagination
                   "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # the planner, evaluations
