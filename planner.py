@@ -124,7 +124,7 @@ class SMCPlanner:
         # by a temperature and by the actor's return scale S (DreamerV3's return normalisation);
         # the defaults (1, off) are Eq. 6 as printed. Trained with log w / S (50K, seeds 0-2, results/sweep.md,
         # "What in training with SMC costs?") the draw is all but uniform at the end of a run (64 particles'
-        # effective sample size 62-64, against 1.3-54 raw) and the returns are no higher: reacher_easy 308.9
+        # effective sample size 61.5-64, against 1.3-54 raw) and the returns are no higher: reacher_easy 308.9
         # against 470.4, walker_stand 541.1 against 620.2 with Eq. 6 on the same seeds.
         log_w = log_w / (cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0))
         n = _draw(log_w, generator)                                 # line 31: tau_n ~ Categorical(w)
