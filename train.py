@@ -352,9 +352,10 @@ def train(cfg, resume=False):
     # 64 prompts and 8 x 64 actions and latents per decision, the policy alone one prompt and one action, and
     # with one shared generator a run with planning and one without imagined with different random numbers
     # from their first acted step on. With its own generator a with / without pair differs only through the
-    # data it collects. It changes no distribution: SMC with a uniform draw, which executes a sample of the
-    # policy, ended 272-811 on reacher_easy seeds 0-3 with the shared generator, about the spread of runs
-    # without planning (results/sweep.md, "What in training with SMC costs?").
+    # data it collects. It changes no distribution, only which random numbers a run draws. How far those alone
+    # move a run: SMC with a uniform draw (which executes a sample of the policy) ended at 272-811 on
+    # reacher_easy seeds 0-3 with the shared generator, runs without planning at 505-730 (results/sweep.md,
+    # "What in training with SMC costs?").
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1),  # the learner's imagination
                   "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # the planner, evaluations
@@ -438,8 +439,9 @@ def train(cfg, resume=False):
         calib = rec.calibration(cfg.gamma)
         if calib:
             calibration.append(calib)
-        if rec.planner_stats():
-            planner_stats.append(rec.planner_stats())
+        stats = rec.planner_stats()
+        if stats:
+            planner_stats.append(stats)
         bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
                         "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
 
