@@ -209,8 +209,9 @@ def load_checkpoint(path, wm, agent, replay, generators):
         replay.load_state_dict(ckpt["replay"])
         torch.set_rng_state(ckpt["torch_rng"])
         for k, g in generators.items():
-            if k in ckpt["generators"]:   # checkpoints from before acting had a generator of its own lack "act"
-                g.set_state(ckpt["generators"][k])
+            if k == "act" and k not in ckpt["generators"]:   # from before acting had a generator of its own:
+                continue                                     # it starts from its seed
+            g.set_state(ckpt["generators"][k])
         if "cuda_rng" in ckpt and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
         return ckpt["counters"]
@@ -349,7 +350,7 @@ def train(cfg, resume=False):
     torch.manual_seed(cfg.seed)
     # NOTE (not in the paper): acting draws from a generator of its own, so that the learner's random numbers
     # (imagination starts, prompts, actions and latents in imagination) do not depend on the planner: SMC draws
-    # 64 prompts and 8 x 64 actions and latents per decision, the policy alone one prompt and one action, and
+    # N_p prompts and L x N_p actions and latents per decision, the policy alone one prompt and one action, and
     # with one shared generator a run with planning and one without imagined with different random numbers
     # from their first acted step on. With its own generator a with / without pair differs only through the
     # data it collects. It changes no distribution, only which random numbers a run draws. How far those alone

@@ -112,6 +112,29 @@ def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp
     assert not torch.equal(smc["generators"]["act"], policy["generators"]["act"])   # what the planners drew
 
 
+def test_a_checkpoint_without_the_acting_generator_loads_one_without_another_does_not(finished_run, tmp_path):
+    """Checkpoints written before acting had a generator of its own lack "act" only: they resume with a fresh
+    acting stream. A checkpoint that lacks another generator is broken and refused."""
+    import envs
+    cfg = load_config(finished_run / "config.json")
+    env = envs.make_env(cfg.task, seed=0, **train.env_options(cfg))
+    wm, agent, _ = train.build(cfg, env)
+    env.close()
+    ckpt = torch.load(finished_run / "checkpoint.pt", weights_only=False)
+    gens = lambda: {"cpu": torch.Generator(), "model": torch.Generator(), "act": torch.Generator().manual_seed(3)}
+    for missing, loads in (("act", True), ("model", False)):
+        bad = dict(ckpt, generators={k: v for k, v in ckpt["generators"].items() if k != missing})
+        torch.save(bad, tmp_path / f"{missing}.pt")
+        g = gens()
+        if loads:
+            train.load_checkpoint(tmp_path / f"{missing}.pt", wm, agent, Replay(cfg.replay_capacity), g)
+            assert torch.equal(g["model"].get_state(), ckpt["generators"]["model"])
+            assert torch.equal(g["act"].get_state(), torch.Generator().manual_seed(3).get_state())
+        else:
+            with pytest.raises(RuntimeError, match="cannot be loaded"):
+                train.load_checkpoint(tmp_path / f"{missing}.pt", wm, agent, Replay(cfg.replay_capacity), g)
+
+
 def test_planner_stats_is_the_median_effective_sample_size_of_the_episode():
     rec = train.EpisodeRecorder(torch.zeros(3), 2)
     for ess in (64.0, 2.0, 5.0, 9.0):
