@@ -324,10 +324,26 @@ def bench_learn(args):
 BEFORE_64 = {"--train_ratio": "32", "--imag_starts": "128", "--div_cst_retnorm": "false"}
 
 
+def _pinned(pins, flags):
+    """flags, plus each (flag, value) of pins that they do not name themselves"""
+    named = set(flags[0::2])
+    return [*flags, *(x for flag, value in pins.items() if flag not in named for x in (flag, value))]
+
+
 def at_32(*flags):
     """flags, plus the old value of each default in BEFORE_64 that they do not name themselves"""
-    named = set(flags[0::2])
-    return [*flags, *(x for flag, value in BEFORE_64.items() if flag not in named for x in (flag, value))]
+    return _pinned(BEFORE_64, flags)
+
+
+# The three values the tiny defaults moved to (bc00ee4), named by the FOCUS sets run at them, so that those sets
+# keep measuring what their logs measured if a default moves again (the flat sets name their two by hand:
+# --div_cst_retnorm does nothing without L_div and L_cst, and their logged command lines leave it out).
+AT_64 = {"--train_ratio": "64", "--div_cst_retnorm": "true", "--imag_starts": "64"}
+
+
+def at_64(*flags):
+    """flags, plus the value of each default in AT_64 that they do not name themselves"""
+    return _pinned(AT_64, flags)
 
 
 SWEEP_SETS = {
@@ -387,24 +403,19 @@ SWEEP_SETS = {
     # twice the updates (the tiny defaults since). FOCUS's actor-critic update (N_c candidates per step) is ~75%
     # of its update time at 64.
     "flat_tr64_s64": ["--preference", "off", "--train_ratio", "64", "--imag_starts", "64"],
-    "focus_tr64_retnorm_s64": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64"],
+    "focus_tr64_retnorm_s64": at_64(),
     # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?
-    "focus_tr64_retnorm_s64_no_planning": ["--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true",
-                                           "--imag_starts", "64"],
+    "focus_tr64_retnorm_s64_no_planning": at_64("--planner", "policy"),
     # L_div and L_cst off until the returns spread (finger_spin), and off altogether (bench.py noreward)
-    "focus_tr64_retnorm_s64_gate": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
-                                    "--div_cst_gate", "true"],
-    "focus_tr64_retnorm_s64_no_div_cst": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
-                                          "--div_scale", "0", "--cst_scale", "0"],
+    "focus_tr64_retnorm_s64_gate": at_64("--div_cst_gate", "true"),
+    "focus_tr64_retnorm_s64_no_div_cst": at_64("--div_scale", "0", "--cst_scale", "0"),
     # SMC's log-weights divided by the actor's return scale S (--smc_retnorm): is the cost of training with SMC
     # Eq. 6's raw-unit greediness, which grows with the critic's values over a run?
-    "focus_tr64_retnorm_s64_smcnorm": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
-                                       "--smc_retnorm", "true"],
+    "focus_tr64_retnorm_s64_smcnorm": at_64("--smc_retnorm", "true"),
     # the control: SMC with an infinite temperature draws its particle uniformly, so the executed action is a sample
     # of the policy, as without planning, while everything else of SMC (its computations, the random numbers it
     # consumes) stays: does training with it cost as with Eq. 6's draw?
-    "focus_tr64_retnorm_s64_smc_uniform": ["--train_ratio", "64", "--div_cst_retnorm", "true", "--imag_starts", "64",
-                                           "--smc_temp", "1e9"],
+    "focus_tr64_retnorm_s64_smc_uniform": at_64("--smc_temp", "1e9"),
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight

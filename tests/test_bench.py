@@ -143,6 +143,20 @@ def test_at_32_pins_the_old_defaults_a_set_does_not_name():
     assert (new.train_ratio, new.imag_starts, new.div_cst_retnorm) == (64.0, 64, True)
 
 
+def test_at_64_pins_the_current_defaults_a_set_does_not_name():
+    """The FOCUS sets run at the current defaults name those three values through at_64, which keeps a set's
+    own value where it names one; today they are the defaults, so these sets resolve to the defaults plus
+    their own flags."""
+    assert bench.at_64("--imag_starts", "128", "--planner", "policy") == [
+        "--imag_starts", "128", "--planner", "policy", "--train_ratio", "64", "--div_cst_retnorm", "true"]
+    defaults, _ = config.parse_args(["--task", "walker_stand"])
+    for name, flags in bench.SWEEP_SETS.items():
+        if name.startswith("focus_tr64_retnorm_s64"):
+            cfg, _ = config.parse_args(["--task", "walker_stand", *flags])
+            assert (cfg.train_ratio, cfg.imag_starts, cfg.div_cst_retnorm) == (
+                defaults.train_ratio, defaults.imag_starts, defaults.div_cst_retnorm), name
+
+
 def test_targets_table_from_committed_logs(tmp_path, capsys):
     """bench.py targets: finals from logs/sweep and logs/alone, a 20-episode evaluation replacing the run's
     own final where there is one, unfinished runs left out, ratios with their delta-method standard error."""
