@@ -416,6 +416,9 @@ SWEEP_SETS = {
     # of the policy, as without planning, while everything else of SMC (its computations, the random numbers it
     # consumes) stays: does training with it cost as with Eq. 6's draw?
     "focus_tr64_retnorm_s64_smc_uniform": at_64("--smc_temp", "1e9"),
+    # collecting with the policy, planning at evaluation only (--collect policy): trains bit for bit as the
+    # no-planning set of the same seed (evaluations draw from a generator of their own); its evaluations use SMC
+    "focus_tr64_retnorm_s64_collect_policy": at_64("--collect", "policy"),
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight

@@ -191,6 +191,10 @@ class Config:
     prior_logits: str = field(default="", metadata={"help": "prior added to preference logits per unit name, e.g. right_hip_y=2,left_hip_y=2"})
     # ---- planner (Section 3.4) ----
     planner: str = field(default="smc", metadata={"help": "action selection: smc (Eq. 6) | cem | mppi | policy (no planning)"})
+    # NOTE (not in the paper): Algorithm 1 collects its data with the planner (line 18); --collect policy lets
+    # pi_phi1, pi_phi2 alone act while training, as DreamerV3 collects, and plans at evaluation only. The
+    # default is Algorithm 1's. What training with SMC costs at the tiny defaults: results/sweep.md.
+    collect: str = field(default="planner", metadata={"help": "who acts in the environment while training: planner (--planner, Algorithm 1 line 18) | policy (pi_phi1, pi_phi2 alone, as DreamerV3 collects; evaluations still use --planner)"})
     n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
     plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
     smc_temp: float = field(default=1.0, metadata={"help": "SMC: particles are drawn from softmax(log w / (smc_temp * scale)); 1 = Eq. 6"})
@@ -241,6 +245,7 @@ CHOICES = {
     "preference": ("on", "off"),
     "prompt": ("bernoulli", "gumbel_topk"),
     "planner": ("smc", "cem", "mppi", "policy"),
+    "collect": ("planner", "policy"),
     "div_cst_norm": ("mean", "sum"),
     "div_cst_prompt_grad": ("both", "div", "none"),
     "prompt_input_init": ("torch", "zero"),

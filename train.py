@@ -22,6 +22,7 @@ Usage:
     python train.py --resume runs/humanoid_walk/20250101-120000
 """
 
+import dataclasses
 import difflib
 import json
 import math
@@ -345,6 +346,7 @@ def mean_metrics(history):
 def train(cfg, resume=False):
     import envs
     from tqdm import tqdm
+    from planner import make_planner
     logdir = Path(cfg.logdir)
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -359,7 +361,9 @@ def train(cfg, resume=False):
     # "What in training with SMC costs?").
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1),  # the learner's imagination
-                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # the planner, evaluations
+                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # collecting (the planner)
+    # Evaluations draw from a fresh generator each (eval_generator), so that how often and with what a run is
+    # evaluated changes nothing in what it learns.
     env_kwargs = env_options(cfg)
     probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)   # sizes and unit names for build()
     try:
@@ -386,7 +390,9 @@ def train(cfg, resume=False):
     # NOTE (not in the paper): the training env is seeded by (seed, episodes so far), so a resumed run
     # continues with fresh, reproducible episodes (a simulator state cannot be saved mid-episode).
     env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_kwargs)
-    acting = Acting(wm, planner, env.action_dim, device)
+    # Who collects (Algorithm 1, line 18: the planner; --collect policy: pi_phi1, pi_phi2 alone, a NOTE in config.py)
+    collector = planner if cfg.collect == "planner" else make_planner(dataclasses.replace(cfg, planner="policy"), wm, agent)
+    acting = Acting(wm, collector, env.action_dim, device)
     metrics_file = open(logdir / "metrics.jsonl", "a")
     history, episode_returns, latest = [], [], None   # metrics since the last log line; the newest update
     calibration = []                                  # value calibration of the episodes since then
@@ -396,7 +402,7 @@ def train(cfg, resume=False):
     start_wall = session_start - counters["wall_s"]     # wall_s counts over resumes
     last_ckpt, last_log = time.time(), (time.time(), counters["env_steps"])
     bar = tqdm(total=cfg.steps, initial=counters["env_steps"], unit="frame", dynamic_ncols=True,
-               desc=f"{cfg.task} {cfg.planner}")
+               desc=f"{cfg.task} {cfg.planner}" + (" (collecting: policy)" if cfg.collect == "policy" else ""))
 
     def checkpoint():
         safe["wall_s"] = time.time() - start_wall
@@ -451,7 +457,7 @@ def train(cfg, resume=False):
         nonlocal safe, last_ckpt
         if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
             log_if_due()   # the training line first, so that its fps and updates_per_s leave out the evaluation
-            result = run_eval(cfg, wm, agent, generators["act"])
+            result = run_eval(cfg, wm, agent, eval_generator(cfg))
             while counters["next_eval"] <= counters["env_steps"]:
                 counters["next_eval"] += cfg.eval_every
             bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
@@ -510,7 +516,7 @@ def train(cfg, resume=False):
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
         safe = dict(counters)
-        final = run_eval(cfg, wm, agent, generators["act"], record=True)
+        final = run_eval(cfg, wm, agent, eval_generator(cfg), record=True)
         trace = final.pop("trace")
         log(final)
         checkpoint()
@@ -536,6 +542,17 @@ def train(cfg, resume=False):
 
 # Evaluation episodes run on their own env, seeded apart from the training env's (seed * 100_003 + episode).
 EVAL_SEED_OFFSET = 10_000
+
+
+def eval_generator(cfg):
+    """The random numbers of one evaluation: a fresh generator, the same for every evaluation of a run and for
+    `train.py --eval DIR`, which so reproduces a run's final evaluation (with the same --eval_episodes).
+
+    NOTE (not in the paper): evaluations draw nothing from the generators that training uses, so a run learns
+    the same whatever --eval_every, --eval_episodes or its evaluation's planner; and a run that collects with the
+    policy (--collect policy) trains exactly as one with --planner policy, its evaluations with the planner
+    measuring planning on the same training."""
+    return torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)
 
 
 def run_eval(cfg, wm, agent, generator, record=False):
@@ -577,8 +594,7 @@ def load_trained(cfg, run_dir):
 def eval_saved_run(cfg, run_dir):
     """`python train.py --eval DIR`: evaluate DIR's checkpoint, redraw its plots, write eval.json."""
     env, wm, agent = load_trained(cfg, run_dir)
-    generator = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)
-    result = run_eval(cfg, wm, agent, generator, record=True)
+    result = run_eval(cfg, wm, agent, eval_generator(cfg), record=True)
     make_plots(run_dir, env.unit_names, result.pop("trace"))
     (Path(run_dir) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"eval return {result['eval_return_mean']:.1f} +- {result['eval_return_std']:.1f} "

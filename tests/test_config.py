@@ -93,7 +93,8 @@ def test_every_field_is_a_flag(tmp_path):
     strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
                    preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
                    div_cst_norm="sum", candidate_action="resample", div_std="detach", div_cst_prompt_grad="none",
-                   prompt_input_init="zero", div_cst_indicator="constant", action_clip_grad="clip")
+                   prompt_input_init="zero", div_cst_indicator="constant", action_clip_grad="clip",
+                   collect="policy")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:

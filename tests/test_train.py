@@ -112,6 +112,32 @@ def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp
     assert not torch.equal(smc["generators"]["act"], policy["generators"]["act"])   # what the planners drew
 
 
+def test_collecting_with_the_policy_trains_as_without_planning_and_evaluates_with_the_planner(tmp_path):
+    """--collect policy: pi_phi1, pi_phi2 act while training, SMC at evaluation. Evaluations draw from a fresh
+    generator of their own, so the run trains bit for bit as one with --planner policy, also when it is evaluated
+    more often (eval_generator's NOTE); only its evaluations, made with SMC, differ."""
+    runs = {"collect": ("--collect", "policy", "--eval_every", "100"), "policy": ("--planner", "policy")}
+    ckpts, rows = {}, {}
+    for name, flags in runs.items():
+        d = run(tmp_path, "--steps", "400", "--prefill", "200", *flags, name=name)
+        ckpts[name], rows[name] = torch.load(d / "checkpoint.pt", weights_only=False), metrics(d)
+    a, b = ckpts["collect"], ckpts["policy"]
+    assert a["counters"]["updates"] == b["counters"]["updates"] > 0
+    for part in ("wm", "agent"):
+        assert a[part].keys() == b[part].keys()
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+    episodes = lambda c: c["replay"]["episodes"]                        # the same data collected
+    assert len(episodes(a)) == len(episodes(b)) and all(
+        torch.equal(x[k], y[k]) for x, y in zip(episodes(a), episodes(b)) for k in x)
+    for k in ("cpu", "model", "act"):
+        assert torch.equal(a["generators"][k], b["generators"][k]), k
+    # no SMC while collecting; SMC at evaluation: other returns than the policy's, on the same weights
+    assert not any("smc_ess" in r for r in rows["collect"])
+    evals = lambda name: [r["eval_returns"] for r in rows[name] if "eval_returns" in r]
+    assert len(evals("collect")) > len(evals("policy")) >= 2
+    assert evals("collect")[-1] != evals("policy")[-1]
+
+
 def test_a_checkpoint_without_the_acting_generator_loads_one_without_another_does_not(finished_run, tmp_path):
     """Checkpoints written before acting had a generator of its own lack "act" only: they resume with a fresh
     acting stream. A checkpoint that lacks another generator is broken and refused."""
@@ -153,6 +179,8 @@ def test_eval_of_a_saved_run(finished_run, capsys):
     result = train.main(["--eval", str(finished_run)])
     assert set(result) >= {"eval_return_mean", "eval_return_std", "eval_returns"}
     assert json.loads((finished_run / "eval.json").read_text())["eval_return_mean"] == result["eval_return_mean"]
+    # the same random numbers as the run's own final evaluation (eval_generator), on the same weights and episodes
+    assert result["eval_returns"] == [r for r in metrics(finished_run) if "eval_returns" in r][-1]["eval_returns"]
     assert (finished_run / "videos" / "eval.mp4").is_file()
     assert "eval return" in capsys.readouterr().out
 
