@@ -131,6 +131,7 @@ def test_collecting_with_the_policy_trains_as_without_planning_and_evaluates_wit
         torch.equal(x[k], y[k]) for x, y in zip(episodes(a), episodes(b)) for k in x)
     for k in ("cpu", "model", "act"):
         assert torch.equal(a["generators"][k], b["generators"][k]), k
+    assert torch.equal(a["torch_rng"], b["torch_rng"])
     # no SMC while collecting; SMC at evaluation: other returns than the policy's, on the same weights
     assert not any("smc_ess" in r for r in rows["collect"])
     evals = lambda name: [r["eval_returns"] for r in rows[name] if "eval_returns" in r]
