@@ -193,7 +193,10 @@ class Config:
     planner: str = field(default="smc", metadata={"help": "action selection: smc (Eq. 6) | cem | mppi | policy (no planning)"})
     # NOTE (not in the paper): Algorithm 1 collects its data with the planner (line 18); --collect policy lets
     # pi_phi1, pi_phi2 alone act while training, as DreamerV3 collects, and plans at evaluation only. The
-    # default is Algorithm 1's. What training with SMC costs at the tiny defaults: results/sweep.md.
+    # default is Algorithm 1's. Measured at the tiny defaults (results/sweep.md, "Paired on one learner stream"):
+    # reacher_easy's runs trained with SMC end lower and more spread than those without (410.2 +- 216.9 against
+    # 593.8 +- 107.6 on 20 episodes, nine runs each; paired by seed -84.6 +- 90.1 over four), while at evaluation
+    # SMC is level with the policy alone (+1.1 +- 6.8 over eight checkpoints).
     collect: str = field(default="planner", metadata={"help": "who acts in the environment while training: planner (--planner, Algorithm 1 line 18) | policy (pi_phi1, pi_phi2 alone, as DreamerV3 collects; evaluations still use --planner)"})
     n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
     plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
