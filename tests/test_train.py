@@ -97,14 +97,25 @@ def test_updates_follow_train_ratio(finished_run):
     assert metrics(finished_run)[-1]["step"] == 100
 
 
-def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp_path):
+@pytest.fixture(scope="module")
+def policy_run(tmp_path_factory):
+    """The finished run's settings with the policy alone acting (no planning), for the tests that compare with it
+    bit for bit. On one thread, as the tests' runs (conftest's one_thread is set up after a module's fixtures):
+    two threads sum in another order, to other last bits."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return run(tmp_path_factory.mktemp("policy"), "--steps", "400", "--prefill", "200", "--planner", "policy")
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp_path, policy_run):
     """Acting has a generator of its own (a NOTE in train.py): SMC's many draws per decision leave the learner's
     stream where the policy alone leaves it, so that a with / without pair imagines with the same random numbers."""
-    ckpts = {}
-    for planner in ("smc", "policy"):
-        d = run(tmp_path, "--steps", "400", "--prefill", "200", "--planner", planner, name=planner)
-        ckpts[planner] = torch.load(d / "checkpoint.pt", weights_only=False)
-    smc, policy = ckpts["smc"], ckpts["policy"]
+    d = run(tmp_path, "--steps", "400", "--prefill", "200", "--planner", "smc", name="smc")
+    smc = torch.load(d / "checkpoint.pt", weights_only=False)
+    policy = torch.load(policy_run / "checkpoint.pt", weights_only=False)
     assert smc["counters"]["updates"] == policy["counters"]["updates"] > 0
     assert torch.equal(smc["generators"]["model"], policy["generators"]["model"])   # imagination
     assert torch.equal(smc["torch_rng"], policy["torch_rng"])                       # the world model's latents
@@ -112,15 +123,14 @@ def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp
     assert not torch.equal(smc["generators"]["act"], policy["generators"]["act"])   # what the planners drew
 
 
-def test_collecting_with_the_policy_trains_as_without_planning_and_evaluates_with_the_planner(tmp_path):
+def test_collecting_with_the_policy_trains_as_without_planning_and_evaluates_with_the_planner(tmp_path, policy_run):
     """--collect policy: pi_phi1, pi_phi2 act while training, SMC at evaluation. Evaluations draw from a fresh
     generator of their own, so the run trains bit for bit as one with --planner policy, also when it is evaluated
     more often (eval_generator's NOTE); only its evaluations, made with SMC, differ."""
-    runs = {"collect": ("--collect", "policy", "--eval_every", "100"), "policy": ("--planner", "policy")}
+    d = run(tmp_path, "--steps", "400", "--prefill", "200", "--collect", "policy", "--eval_every", "100", name="collect")
     ckpts, rows = {}, {}
-    for name, flags in runs.items():
-        d = run(tmp_path, "--steps", "400", "--prefill", "200", *flags, name=name)
-        ckpts[name], rows[name] = torch.load(d / "checkpoint.pt", weights_only=False), metrics(d)
+    for name, path in (("collect", d), ("policy", policy_run)):
+        ckpts[name], rows[name] = torch.load(path / "checkpoint.pt", weights_only=False), metrics(path)
     a, b = ckpts["collect"], ckpts["policy"]
     assert a["counters"]["updates"] == b["counters"]["updates"] > 0
     for part in ("wm", "agent"):
