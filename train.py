@@ -361,7 +361,7 @@ def train(cfg, resume=False):
     # "What in training with SMC costs?").
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1),  # the learner's imagination
-                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # collecting (the planner)
+                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # collecting (--collect)
     # Evaluations draw from a fresh generator each (eval_generator), so that how often and with what a run is
     # evaluated changes nothing in what it learns.
     env_kwargs = env_options(cfg)
