@@ -922,8 +922,7 @@ def bench_acfit(args):
             row = {"set": name, "seed": seed, "n_c": agent.n_c, "imag_return": mean("imag_return"),
                    "action_std_start": mean("action_std_start"), "prompt_density": mean("prompt_density")}
             for planner in ("policy", "smc"):
-                out = run_eval(dataclasses.replace(cfg, planner=planner, eval_episodes=args.episodes), wm, agent,
-                               torch.Generator().manual_seed(seed + 2))
+                out = run_eval(dataclasses.replace(cfg, planner=planner, eval_episodes=args.episodes), wm, agent)
                 row[f"eval_{planner}"], row[f"eval_{planner}_std"] = out["eval_return_mean"], out["eval_return_std"]
             rows.append(row)
             density = "-" if row["prompt_density"] is None else f"{row['prompt_density']:.2f}"
@@ -960,7 +959,7 @@ def bench_planeval(args):
         cfgs, cells = {p: parse_args(flags(p))[0] for p in args.planners}, {}
         wm, agent = _load_for_eval(cfgs[args.planners[0]], run)   # once per run: the planner does not change what is built
         for planner, cfg in cfgs.items():
-            result = run_eval(cfg, wm, agent, torch.Generator().manual_seed(cfg.seed + 2))   # train.py --eval's seed
+            result = run_eval(cfg, wm, agent)   # train.py --eval's episodes and random numbers
             cells[planner] = result
             if out_dir:
                 name = f"eval{cfg.eval_episodes}-{Path(run).name}-{planner}{args.tag}.json"
@@ -1161,7 +1160,7 @@ def bench_smcrank(args):
     draw that picked, say, bolder actions would show here even where the ranking columns say nothing."""
     import planner as planner_module
     from config import parse_args
-    from train import Acting, env_options
+    from train import Acting, env_options, eval_generator
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
           "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std | "
           "rewards alone: rank corr. | critic's part alone: rank corr. | imagined vs real first step: rank corr. | "
@@ -1179,7 +1178,7 @@ def bench_smcrank(args):
         if not hasattr(env, "dmc"):
             raise SystemExit(f"smcrank: DeepMind Control tasks only (it saves and restores their MuJoCo state); got {cfg.task}")
         acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device("cpu"))
-        generator, filter_gen = torch.Generator().manual_seed(cfg.seed + 2), torch.Generator().manual_seed(1)
+        generator, filter_gen = eval_generator(cfg), torch.Generator().manual_seed(1)
         recorder = _Recorder(planner_module.sample_action)
         # the planner's imagined v(s_h) and r_h, per particle (instance attributes shadow the methods)
         agent.value, wm.reward.mean = value_rec, reward_rec = _Recorder(agent.value), _Recorder(wm.reward.mean)

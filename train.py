@@ -457,7 +457,7 @@ def train(cfg, resume=False):
         nonlocal safe, last_ckpt
         if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
             log_if_due()   # the training line first, so that its fps and updates_per_s leave out the evaluation
-            result = run_eval(cfg, wm, agent, eval_generator(cfg))
+            result = run_eval(cfg, wm, agent)
             while counters["next_eval"] <= counters["env_steps"]:
                 counters["next_eval"] += cfg.eval_every
             bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
@@ -516,7 +516,7 @@ def train(cfg, resume=False):
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
         safe = dict(counters)
-        final = run_eval(cfg, wm, agent, eval_generator(cfg), record=True)
+        final = run_eval(cfg, wm, agent, record=True)
         trace = final.pop("trace")
         log(final)
         checkpoint()
@@ -555,14 +555,15 @@ def eval_generator(cfg):
     return torch.Generator(device=cfg.device).manual_seed(cfg.seed + 2)
 
 
-def run_eval(cfg, wm, agent, generator, record=False):
-    """Evaluation episodes with the planner, on their own env (same seed every time: comparable)."""
+def run_eval(cfg, wm, agent, record=False):
+    """Evaluation episodes with the planner, on their own env and random numbers (eval_generator; the same
+    every time: comparable)."""
     import envs
     from planner import make_planner
     env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
     acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
     try:
-        returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), generator, record=record)
+        returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), eval_generator(cfg), record=record)
     finally:
         env.close()  # frees the simulator and its rendering contexts
     out = {"eval_return_mean": statistics.fmean(returns), "eval_return_std": statistics.pstdev(returns),
@@ -594,7 +595,7 @@ def load_trained(cfg, run_dir):
 def eval_saved_run(cfg, run_dir):
     """`python train.py --eval DIR`: evaluate DIR's checkpoint, redraw its plots, write eval.json."""
     env, wm, agent = load_trained(cfg, run_dir)
-    result = run_eval(cfg, wm, agent, eval_generator(cfg), record=True)
+    result = run_eval(cfg, wm, agent, record=True)
     make_plots(run_dir, env.unit_names, result.pop("trace"))
     (Path(run_dir) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"eval return {result['eval_return_mean']:.1f} +- {result['eval_return_std']:.1f} "
