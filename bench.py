@@ -421,6 +421,8 @@ SWEEP_SETS = {
     "focus_tr64_retnorm_s64_collect_policy": at_64("--collect", "policy"),
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
+    # the flat variant collecting with its policy and evaluated through SMC: trains bit for bit as the set above
+    "flat_tr64_s64_collect_policy": ["--preference", "off", "--collect", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the critic also trained on lambda-returns of the replayed rewards (DreamerV3's later replay value loss, weight
     # 0.3 as there), at the tiny defaults otherwise: does it tie the critic's values to the returns really obtained?
     "focus_repval": ["--repval_scale", "0.3"],
