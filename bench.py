@@ -440,6 +440,10 @@ SWEEP_SETS = {
     "focus_clip": at_32("--action_clip_grad", "clip"),
     "flat_clip": at_32("--preference", "off", "--action_clip_grad", "clip"),
 }
+# The tiny preset collects with the policy since the sets above were run (config.py, --collect); each of them that
+# does not name --collect ran with its planner collecting, as Algorithm 1 does, and keeps doing so.
+SWEEP_SETS = {name: flags if name in ("defaults", "flat") else _pinned({"--collect": "planner"}, flags)
+              for name, flags in SWEEP_SETS.items()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -450,16 +454,22 @@ TARGET_TASKS = ("walker_stand", "cartpole_balance", "reacher_easy")
 PUBLISHED_50K = {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548}   # DreamerV3, read off its curves
 # (label, sweep set) rows: each names what sets it apart, "/ S" = L_div and L_cst divided by the return scale
 TARGET_ROWS = [
-    ("flat, defaults (train_ratio 64, 64 imagination starts)", "flat_tr64_s64"),
-    ("flat, defaults, acting with its policy as DreamerV3 does (trained without planning)", "flat_tr64_s64_no_planning"),
+    ("flat, defaults (collecting with its policy, SMC at evaluation; train_ratio 64, 64 imagination starts)",
+     "flat_tr64_s64_collect_policy"),
+    ("flat, collecting with SMC (Algorithm 1 line 18; the defaults before the policy collected)", "flat_tr64_s64"),
+    ("flat, trained and evaluated with its policy, as DreamerV3 (no planning)", "flat_tr64_s64_no_planning"),
     ("flat, train_ratio 64, 128 starts", "flat_tr64"),
     ("flat, train_ratio 32, 128 starts (the previous defaults)", "flat_wm1e3"),
     ("flat, train_ratio 32, 128 starts, --critic_lr 1e-3", "flat_critic1e3"),
-    ("FOCUS, defaults (train_ratio 64, 64 starts, / S)", "focus_tr64_retnorm_s64"),
-    ("FOCUS, defaults, trained without planning", "focus_tr64_retnorm_s64_no_planning"),
-    ("FOCUS, defaults, --div_cst_gate true", "focus_tr64_retnorm_s64_gate"),
-    ("FOCUS, defaults, SMC's log w / S (--smc_retnorm true)", "focus_tr64_retnorm_s64_smcnorm"),
-    ("FOCUS, defaults, SMC drawing uniformly (--smc_temp 1e9)", "focus_tr64_retnorm_s64_smc_uniform"),
+    ("FOCUS, defaults (collecting with the policy, SMC at evaluation; train_ratio 64, 64 starts, / S)",
+     "focus_tr64_retnorm_s64_collect_policy"),
+    ("FOCUS, collecting with SMC (Algorithm 1 line 18; the defaults before the policy collected)", "focus_tr64_retnorm_s64"),
+    ("FOCUS, defaults, the same checkpoints acting with the policy alone (no planning)",
+     "focus_tr64_retnorm_s64_collect_policy:policy"),
+    ("FOCUS, trained and evaluated without planning", "focus_tr64_retnorm_s64_no_planning"),
+    ("FOCUS, collecting with SMC, --div_cst_gate true", "focus_tr64_retnorm_s64_gate"),
+    ("FOCUS, collecting with SMC, SMC's log w / S (--smc_retnorm true)", "focus_tr64_retnorm_s64_smcnorm"),
+    ("FOCUS, collecting with SMC drawing uniformly (--smc_temp 1e9)", "focus_tr64_retnorm_s64_smc_uniform"),
     ("FOCUS, train_ratio 64, 128 starts, / S", "focus_tr64_retnorm"),
     ("FOCUS, train_ratio 64, 128 starts", "focus_tr64"),
     ("FOCUS, train_ratio 32, 128 starts (the previous defaults)", "focus_wm1e3"),
@@ -469,12 +479,17 @@ TARGET_ROWS = [
 ]
 # (label, numerator set, denominator set, target): FOCUS / flat >= 0.95, with planning / without >= 1
 TARGET_RATIOS = [
-    ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
-    ("FOCUS with planning / without, defaults", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_planning", 1.0),
-    ("FOCUS trained with SMC's log w / S, / without planning", "focus_tr64_retnorm_s64_smcnorm", "focus_tr64_retnorm_s64_no_planning", 1.0),
-    ("FOCUS trained with SMC drawing uniformly, / without planning", "focus_tr64_retnorm_s64_smc_uniform",
+    ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64_collect_policy", "flat_tr64_s64_collect_policy", 0.95),
+    ("FOCUS with planning / without, defaults (the same checkpoints: planning at evaluation only)",
+     "focus_tr64_retnorm_s64_collect_policy", "focus_tr64_retnorm_s64_collect_policy:policy", 1.0),
+    ("FOCUS with planning, defaults / trained and evaluated without planning", "focus_tr64_retnorm_s64_collect_policy",
      "focus_tr64_retnorm_s64_no_planning", 1.0),
-    ("FOCUS / flat, defaults with --div_cst_gate true", "focus_tr64_retnorm_s64_gate", "flat_tr64_s64", 0.95),
+    ("FOCUS / flat, both collecting with SMC", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
+    ("FOCUS collecting with SMC / without planning", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS collecting with SMC's log w / S, / without planning", "focus_tr64_retnorm_s64_smcnorm", "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS collecting with SMC drawing uniformly, / without planning", "focus_tr64_retnorm_s64_smc_uniform",
+     "focus_tr64_retnorm_s64_no_planning", 1.0),
+    ("FOCUS / flat, both collecting with SMC, FOCUS with --div_cst_gate true", "focus_tr64_retnorm_s64_gate", "flat_tr64_s64", 0.95),
     ("FOCUS / flat, train_ratio 64, 128 starts (FOCUS / S)", "focus_tr64_retnorm", "flat_tr64", 0.95),
     ("FOCUS / flat, train_ratio 64, 128 starts", "focus_tr64", "flat_tr64", 0.95),
     ("FOCUS / flat, the previous defaults", "focus_wm1e3", "flat_wm1e3", 0.95),
@@ -484,7 +499,9 @@ TARGET_RATIOS = [
 
 def final_returns(logs, task, name, steps=50_000):
     """{seed: final return} of the committed runs of one (task, sweep set), in logs/sweep/ (side by side)
-    and logs/alone/ (runs timed alone).
+    and logs/alone/ (runs timed alone). NAME:policy is the same runs' final checkpoints acting with the policy
+    alone on the same episodes (`bench.py planeval`; logs/reacher_eval20/*.policy.eval20.json on reacher_easy,
+    logs/planning_eval/eval3-*-policy.json on 3 episodes elsewhere): without planning on the same training.
 
     The final return is the 20-episode evaluation in logs/reacher_eval20/ where there is one
     (`train.py --eval DIR --eval_episodes 20`), else the run's last evaluation (3 episodes; the few
@@ -494,6 +511,7 @@ def final_returns(logs, task, name, steps=50_000):
     import re
     from pathlib import Path
     from train import read_metrics
+    name, _, acting = name.partition(":")
     out, seen = {}, set()
     files = [f for sub in ("sweep", "alone") for f in Path(logs, sub).glob(f"{task}-{name}-50k-s*.metrics.jsonl")]
     for f in files:
@@ -503,6 +521,13 @@ def final_returns(logs, task, name, steps=50_000):
         seen.add(seed)
         summary = run_summary(read_metrics(f), steps)
         if summary is None:
+            continue
+        if acting == "policy":
+            found = [Path(logs, "reacher_eval20", f"{task}-{name}-s{seed}.policy.eval20.json"),
+                     Path(logs, "planning_eval", f"eval3-{task}-{name}-s{seed}-policy.json")]
+            found = [f for f in found if f.exists()]
+            if found:
+                out[seed] = json.loads(found[0].read_text())["eval_return_mean"]
             continue
         eval20 = Path(logs, "reacher_eval20", f"{task}-{name}-s{seed}.eval20.json")
         out[seed] = json.loads(eval20.read_text())["eval_return_mean"] if eval20.exists() else summary["final"]

@@ -191,13 +191,18 @@ class Config:
     prior_logits: str = field(default="", metadata={"help": "prior added to preference logits per unit name, e.g. right_hip_y=2,left_hip_y=2"})
     # ---- planner (Section 3.4) ----
     planner: str = field(default="smc", metadata={"help": "action selection: smc (Eq. 6) | cem | mppi | policy (no planning)"})
-    # NOTE (not in the paper): Algorithm 1 collects its data with the planner (line 18); --collect policy lets
-    # pi_phi1, pi_phi2 alone act while training, as DreamerV3 collects, and plans at evaluation only. The
-    # default is Algorithm 1's. Measured at the tiny defaults (results/sweep.md, "Paired on one learner stream"):
-    # reacher_easy's runs trained with SMC end lower and more spread than those without (410.2 +- 216.9 against
-    # 593.8 +- 107.6 on 20 episodes, nine runs each; paired by seed -84.6 +- 90.1 over four), while at evaluation
-    # SMC is level with the policy alone (+1.1 +- 6.8 over eight checkpoints).
-    collect: str = field(default="planner", metadata={"help": "who acts in the environment while training: planner (--planner, Algorithm 1 line 18) | policy (pi_phi1, pi_phi2 alone, as DreamerV3 collects; evaluations still use --planner)"})
+    # NOTE (not in the paper): Algorithm 1 collects its data with the planner (line 18). The tiny preset collects
+    # with pi_phi1, pi_phi2 alone, as DreamerV3 collects, and plans in its evaluations only (they act with
+    # --planner); --collect planner is Algorithm 1, the paper preset's. Such a run trains bit for bit as one with
+    # --planner policy (a test). Why, measured at the tiny defaults collecting with SMC (results/sweep.md): FOCUS
+    # ended lower than without planning on reacher_easy (nine runs each on 20 episodes, 410.2 +- 216.9 against
+    # 593.8 +- 107.6; paired by seed -84.6 +- 90.1 over four) and on walker_stand (4 of 5 seeds by the final,
+    # 575.9 +- 84.2 against 705.2 +- 150.5), while at evaluation SMC is level with the policy (+1.1 +- 6.8 over
+    # eight checkpoints): its weights rank its particles close to chance, so collecting with it bought nothing and
+    # took a fifth of a run's time. Collecting with the policy (3 seeds, "Collecting with the policy"): FOCUS on
+    # reacher_easy 547.3 +- 115.3 with SMC at evaluation (543.6 with the policy on the same checkpoints) against
+    # 362.9 +- 176.5 collecting with SMC (5 seeds), and 1.13 +- 0.39 of its flat variant (0.64 +- 0.19 before).
+    collect: str = field(default="policy", metadata={"help": "who acts in the environment while training: policy (pi_phi1, pi_phi2 alone, as DreamerV3 collects; evaluations use --planner) | planner (--planner, Algorithm 1 line 18; the paper preset)"})
     n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
     plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
     smc_temp: float = field(default=1.0, metadata={"help": "SMC: particles are drawn from softmax(log w / (smc_temp * scale)); 1 = Eq. 6"})
@@ -227,6 +232,7 @@ PRESETS = {
         wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5, gamma=1 - 1 / 333,
         # Algorithm 1 line 14, Eq. 3 and Eq. 5 as printed (the tiny preset's departures are measured at its size only)
         candidate_action="keep", div_std="grad", div_cst_retnorm=False,
+        collect="planner",   # Algorithm 1 line 18: the planner acts while training too
         # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
         # a policy step is 2 frames, so 256 replayed steps per frame.
         train_ratio=256.0,

@@ -5,6 +5,7 @@ This file implements Algorithm 1 (the outer loop that alternates environment int
 with world-model and behaviour learning). It is read top to bottom:
 
     1. Acting       the online posterior s_t and the planner's action a_t (lines 18-34), one episode's record
+                    (the tiny preset collects with the policy alone and plans in evaluations: --collect, config.py)
     2. Plumbing     checkpoints, metrics.jsonl, pictures
     3. Algorithm 1  build the models, one update (lines 4-16), the training loop (lines 1-36), evaluation
 
@@ -390,7 +391,8 @@ def train(cfg, resume=False):
     # NOTE (not in the paper): the training env is seeded by (seed, episodes so far), so a resumed run
     # continues with fresh, reproducible episodes (a simulator state cannot be saved mid-episode).
     env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_kwargs)
-    # Who collects (Algorithm 1, line 18: the planner; --collect policy: pi_phi1, pi_phi2 alone, a NOTE in config.py)
+    # Who collects: --collect policy (the tiny preset): pi_phi1, pi_phi2 alone, a NOTE in config.py;
+    # --collect planner: the planner, Algorithm 1 line 18 (the paper preset). Evaluations always use the planner.
     collector = planner if cfg.collect == "planner" else make_planner(dataclasses.replace(cfg, planner="policy"), wm, agent)
     acting = Acting(wm, collector, env.action_dim, device)
     metrics_file = open(logdir / "metrics.jsonl", "a")

@@ -200,6 +200,25 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     assert row == "| flat, train_ratio 64, 128 starts | **400.0 +- 81.6 (3)** | not run | 70.0 (1) |"
 
 
+def test_targets_reads_the_same_checkpoints_acting_with_the_policy(tmp_path):
+    """NAME:policy in a targets row: the runs of NAME, each final checkpoint acting with the policy alone (bench.py
+    planeval's JSON: 20 episodes on reacher_easy, 3 elsewhere); a run without such an evaluation is left out."""
+    logs = tmp_path / "logs"
+    (logs / "sweep").mkdir(parents=True)
+    for task in ("reacher_easy", "walker_stand"):
+        for seed in (0, 1):
+            rows = [{"env_steps": 50_000, "wall_s": 600.0, "eval_return_mean": 100.0 + seed}]
+            (logs / "sweep" / f"{task}-flat_tr64-50k-s{seed}.metrics.jsonl").write_text(json.dumps(rows[0]) + "\n")
+    (logs / "reacher_eval20").mkdir()
+    (logs / "reacher_eval20" / "reacher_easy-flat_tr64-s0.eval20.json").write_text(json.dumps({"eval_return_mean": 70.0}))
+    (logs / "reacher_eval20" / "reacher_easy-flat_tr64-s0.policy.eval20.json").write_text(json.dumps({"eval_return_mean": 55.0}))
+    (logs / "planning_eval").mkdir()
+    (logs / "planning_eval" / "eval3-walker_stand-flat_tr64-s1-policy.json").write_text(json.dumps({"eval_return_mean": 9.0}))
+    assert bench.final_returns(logs, "reacher_easy", "flat_tr64") == {0: 70.0, 1: 101.0}
+    assert bench.final_returns(logs, "reacher_easy", "flat_tr64:policy") == {0: 55.0}
+    assert bench.final_returns(logs, "walker_stand", "flat_tr64:policy") == {1: 9.0}
+
+
 def test_targets_refuses_a_seed_logged_twice(tmp_path):
     for sub in ("sweep", "alone"):
         (tmp_path / sub).mkdir()
@@ -221,9 +240,9 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
     committed 50K run config of a set that still exists, the set resolved today must give the logged value of
     these fields (a field missing from an old log predates its flag, whose "off" value is the code of then).
     "defaults" and "flat" are the two sets that follow the defaults by design; results/ names their commit."""
-    before_the_flag = {"div_cst_retnorm": False, "div_std": "grad", "candidate_action": "keep"}
+    before_the_flag = {"div_cst_retnorm": False, "div_std": "grad", "candidate_action": "keep", "collect": "planner"}
     fields = ("train_ratio", "imag_starts", "div_cst_retnorm", "div_std", "candidate_action", "wm_lr", "actor_lr",
-              "critic_lr", "gamma", "horizon", "preference", "planner", "n_c")
+              "critic_lr", "gamma", "horizon", "preference", "planner", "collect", "n_c")
     logs = Path(__file__).resolve().parent.parent / "results" / "run_logs"
     checked = 0
     for path in sorted([*(logs / "sweep").glob("*-50k-s*.config.json"), *(logs / "alone").glob("*-50k-s*.config.json")]):

@@ -47,13 +47,13 @@ def test_defaults_are_tiny_preset():
 
 
 def test_tiny_departs_from_line_14_and_eq_3_and_the_paper_preset_keeps_them():
-    """The tiny preset resamples the kept candidate's action, detaches L_div's std and divides L_div, L_cst
-    by the return scale (the NOTEs in config.py); the paper preset keeps Algorithm 1 line 14, Eq. 3 and
-    Eq. 5 as printed."""
+    """The tiny preset resamples the kept candidate's action, detaches L_div's std, divides L_div, L_cst
+    by the return scale and collects with the policy (the NOTEs in config.py); the paper preset keeps Algorithm 1
+    lines 14 and 18, Eq. 3 and Eq. 5 as printed."""
     tiny, _ = parse_args([])
     paper, _ = parse_args(["--config", "paper"])
-    assert (tiny.candidate_action, tiny.div_std, tiny.div_cst_retnorm) == ("resample", "detach", True)
-    assert (paper.candidate_action, paper.div_std, paper.div_cst_retnorm) == ("keep", "grad", False)
+    assert (tiny.candidate_action, tiny.div_std, tiny.div_cst_retnorm, tiny.collect) == ("resample", "detach", True, "policy")
+    assert (paper.candidate_action, paper.div_std, paper.div_cst_retnorm, paper.collect) == ("keep", "grad", False, "planner")
 
 
 def test_paper_preset():
@@ -94,7 +94,7 @@ def test_every_field_is_a_flag(tmp_path):
                    preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
                    div_cst_norm="sum", candidate_action="resample", div_std="detach", div_cst_prompt_grad="none",
                    prompt_input_init="zero", div_cst_indicator="constant", action_clip_grad="clip",
-                   collect="policy")
+                   collect="planner")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:

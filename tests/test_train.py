@@ -49,8 +49,9 @@ def finished_run(tmp_path_factory):
 
 @pytest.mark.end_to_end
 def test_run_writes_every_output(finished_run):
-    """A whole run (world model, imagination, actor and critic, SMC acting, evaluation) writes its
-    config, metrics with every loss, value calibration, checkpoint, plots and evaluation video."""
+    """A whole run at the defaults (world model, imagination, actor and critic, the policy collecting, SMC
+    evaluating) writes its config, metrics with every loss, value calibration, checkpoint, plots and
+    evaluation video."""
     d = finished_run
     cfg = load_config(d / "config.json")
     assert cfg.steps == 400 and cfg.task == "cartpole_balance" and cfg.logdir == str(d)
@@ -67,9 +68,9 @@ def test_run_writes_every_output(finished_run):
     # value calibration from the episodes the agent acted in (not the random prefill)
     acted = [r for r in rows if "calib_value" in r]
     assert acted and all(math.isfinite(r["calib_value"]) and r["calib_return"] >= 0 for r in acted)
-    # SMC's effective sample size, logged with the acted episodes: between 1 and N_p particles
-    assert all(1.0 <= r["smc_ess"] <= cfg.n_p for r in acted) and not any("smc_ess" in r and "calib_value" not in r
-                                                                            for r in rows)
+    # the policy collects (--collect policy): no SMC in training, so no effective sample size is logged
+    # (test_each_ablation_flag_runs checks it with SMC collecting)
+    assert cfg.collect == "policy" and not any("smc_ess" in r for r in rows)
     assert any("eval_return_mean" in r and "eval_return_std" in r for r in rows)
     # an episode that ends on a logging frame is in that frame's line, not in a second line at the
     # same frame count (which drew a vertical step in the plots)
@@ -113,7 +114,7 @@ def policy_run(tmp_path_factory):
 def test_the_learner_draws_the_same_random_numbers_with_and_without_planning(tmp_path, policy_run):
     """Acting has a generator of its own (a NOTE in train.py): SMC's many draws per decision leave the learner's
     stream where the policy alone leaves it, so that a with / without pair imagines with the same random numbers."""
-    d = run(tmp_path, "--steps", "400", "--prefill", "200", "--planner", "smc", name="smc")
+    d = run(tmp_path, "--steps", "400", "--prefill", "200", "--planner", "smc", "--collect", "planner", name="smc")
     smc = torch.load(d / "checkpoint.pt", weights_only=False)
     policy = torch.load(policy_run / "checkpoint.pt", weights_only=False)
     assert smc["counters"]["updates"] == policy["counters"]["updates"] > 0
@@ -315,17 +316,19 @@ def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path, monkeypatch, c
 
 
 @pytest.mark.parametrize("flags", [
-    ["--planner", "cem"], ["--planner", "mppi"], ["--planner", "policy"], ["--preference", "off"],
+    ["--collect", "planner"], ["--collect", "planner", "--planner", "cem"], ["--collect", "planner", "--planner", "mppi"],
+    ["--planner", "policy"], ["--preference", "off"],
     ["--div_scale", "0", "--cst_scale", "0"], ["--prompt", "gumbel_topk", "--topk_frac", "0.1"],
-    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--smc_resample", "true", "--smc_loglik", "true"],
+    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--collect", "planner", "--smc_resample", "true", "--smc_loglik", "true"],
     ["--candidate_action", "resample", "--shared_noise", "true"],
 ], ids=lambda f: " ".join(f))
 def test_each_ablation_flag_runs(tmp_path, flags):
     d = run(tmp_path, "--steps", "200", "--prefill", "100", "--eval_every", "100000", *flags)
     assert metrics(d)[-1]["env_steps"] == 200
     assert any("wm_loss" in r for r in metrics(d))
-    # only SMC draws among weighted particles: the other planners log no effective sample size
-    smc = "--planner" not in flags
+    # only SMC draws among weighted particles, and it logs their effective sample size with the episodes it
+    # collected: the other planners, and SMC acting in evaluations only (--collect policy, the default), log none
+    smc = "--collect" in flags and "--planner" not in flags
     assert any("smc_ess" in r for r in metrics(d)) == smc
 
 
