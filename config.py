@@ -202,7 +202,7 @@ class Config:
     # took a fifth of a run's time. Collecting with the policy (3 seeds, "Collecting with the policy"): FOCUS on
     # reacher_easy 547.3 +- 115.3 with SMC at evaluation (543.6 with the policy on the same checkpoints) against
     # 362.9 +- 176.5 collecting with SMC (5 seeds), and 1.13 +- 0.39 of its flat variant (0.64 +- 0.19 before);
-    # walker_stand 594.8 (2 seeds; 575.9 before), 0.89 +- 0.36 of its flat variant (2 seeds): not resolved there.
+    # walker_stand 586.9 (3 seeds; 575.9 before), 0.88 +- 0.35 of its flat variant (2 seeds): not resolved there.
     collect: str = field(default="policy", metadata={"help": "who acts in the environment while training: policy (pi_phi1, pi_phi2 alone, as DreamerV3 collects; evaluations use --planner) | planner (--planner, Algorithm 1 line 18; the paper preset)"})
     n_p: int = field(default=64, metadata={"help": "N_p: SMC particles (one fixed prompt each)"})
     plan_horizon: int = field(default=8, metadata={"help": "L: SMC and CEM planning horizon"})
