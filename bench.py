@@ -522,12 +522,12 @@ def final_returns(logs, task, name, steps=50_000):
         summary = run_summary(read_metrics(f), steps)
         if summary is None:
             continue
-        if acting == "policy":
-            found = [Path(logs, "reacher_eval20", f"{task}-{name}-s{seed}.policy.eval20.json"),
-                     Path(logs, "planning_eval", f"eval3-{task}-{name}-s{seed}-policy.json")]
-            found = [f for f in found if f.exists()]
-            if found:
-                out[seed] = json.loads(found[0].read_text())["eval_return_mean"]
+        if acting == "policy":   # bench.py planeval's policy cell: 20 episodes on reacher_easy, 3 elsewhere
+            cells = (Path(logs, "reacher_eval20", f"{task}-{name}-s{seed}.policy.eval20.json"),
+                     Path(logs, "planning_eval", f"eval3-{task}-{name}-s{seed}-policy.json"))
+            cell = next((c for c in cells if c.exists()), None)
+            if cell:
+                out[seed] = json.loads(cell.read_text())["eval_return_mean"]
             continue
         eval20 = Path(logs, "reacher_eval20", f"{task}-{name}-s{seed}.eval20.json")
         out[seed] = json.loads(eval20.read_text())["eval_return_mean"] if eval20.exists() else summary["final"]
