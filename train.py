@@ -148,14 +148,17 @@ def evaluate(env, acting, episodes, generator, record=False, video_size=64):
     With record=True, the first episode also keeps the preference probabilities and the chosen
     prompt at every step (for Fig. 7, 8, 15 analogues) and the rendered frames (for the video).
     trace["success"] holds, for tasks whose info reports success (MyoSuite), 1.0 or 0.0 per episode:
-    whether the task called its goal solved at the episode's last step.
+    whether the task called its goal solved at the episode's last step. trace["ess"] holds SMC's
+    effective sample size at every decision of every episode (empty for the other planners).
     """
-    returns, trace = [], {"probs": [], "prompt": [], "frames": [], "success": []}
+    returns, trace = [], {"probs": [], "prompt": [], "frames": [], "success": [], "ess": []}
     for i in range(episodes):
         obs, done, ret = env.reset(), False, 0.0
         acting.reset()
         while not done:
             action, info = acting(obs, generator)
+            if "ess" in info:
+                trace["ess"].append(info["ess"].item())
             if record and i == 0:
                 if "probs" in info:
                     trace["probs"].append(info["probs"].cpu())
@@ -266,10 +269,15 @@ def make_plots(logdir, unit_names, trace=None):
               "prompt density": curve("prompt_density")}
     if any("div_cst_gate" in r for r in rows):   # --div_cst_gate: the weight it gave L_div and L_cst
         policy["weight of L_div, L_cst (--div_cst_gate)"] = curve("div_cst_gate")
-    if any("smc_ess" in r for r in rows):        # how greedy SMC's draw was: 1 = uniform (the policy alone)
-        n_p = config.load_config(logdir / "config.json").n_p
-        frames, ess = curve("smc_ess")
-        policy["SMC effective sample size / N_p (episode median)"] = (frames, [e / n_p for e in ess])
+    # How greedy SMC's draw was: 1 = uniform (the policy alone), 1 / N_p = one particle takes all the weight.
+    # Training episodes report it only when SMC collects (--collect planner); evaluations whenever SMC evaluates.
+    ess_curves = {"smc_ess": "SMC effective sample size / N_p, training (episode median)",
+                  "eval_smc_ess": "SMC effective sample size / N_p, evaluation (median)"}
+    for key, label in ess_curves.items():
+        if any(key in r for r in rows):
+            n_p = config.load_config(logdir / "config.json").n_p
+            frames, ess = curve(key)
+            policy[label] = (frames, [e / n_p for e in ess])
     plots.line_plot(policy,
                     "Policy: action std, |mean|, share of units selected; SMC's effective sample size", "env frames", "",
                     logdir / "plots" / "policy.png")
@@ -573,6 +581,9 @@ def run_eval(cfg, wm, agent, record=False):
     successes = trace.pop("success")
     if successes:  # tasks that report success (MyoSuite): the share of episodes that ended solved
         out["eval_success_rate"] = statistics.fmean(successes)
+    ess = trace.pop("ess")
+    if ess:        # SMC: how greedy its draw was at evaluation, the median over every decision (N_p = uniform)
+        out["eval_smc_ess"] = statistics.median(ess)
     if record:
         out["trace"] = trace
     return out

@@ -71,7 +71,11 @@ def test_run_writes_every_output(finished_run):
     # the policy collects (--collect policy): no SMC in training, so no effective sample size is logged
     # (test_each_ablation_flag_runs checks it with SMC collecting)
     assert cfg.collect == "policy" and not any("smc_ess" in r for r in rows)
-    assert any("eval_return_mean" in r and "eval_return_std" in r for r in rows)
+    evals = [r for r in rows if "eval_return_mean" in r]
+    assert evals and all("eval_return_std" in r for r in evals)
+    # SMC evaluates, and each evaluation logs its effective sample size: the median over its decisions,
+    # between 1 (one particle takes all the weight) and N_p (a uniform draw)
+    assert all(1.0 <= r["eval_smc_ess"] <= cfg.n_p for r in evals)
     # an episode that ends on a logging frame is in that frame's line, not in a second line at the
     # same frame count (which drew a vertical step in the plots)
     for key in ("episode_return", "calib_value"):
@@ -145,6 +149,8 @@ def test_collecting_with_the_policy_trains_as_without_planning_and_evaluates_wit
     assert torch.equal(a["torch_rng"], b["torch_rng"])
     # no SMC while collecting; SMC at evaluation: other returns than the policy's, on the same weights
     assert not any("smc_ess" in r for r in rows["collect"])
+    assert all("eval_smc_ess" in r for r in rows["collect"] if "eval_returns" in r)
+    assert not any("eval_smc_ess" in r for r in rows["policy"])
     evals = lambda name: [r["eval_returns"] for r in rows[name] if "eval_returns" in r]
     assert len(evals("collect")) > len(evals("policy")) >= 2
     assert evals("collect")[-1] != evals("policy")[-1]
@@ -330,6 +336,8 @@ def test_each_ablation_flag_runs(tmp_path, flags):
     # collected: the other planners, and SMC acting in evaluations only (--collect policy, the default), log none
     smc = "--collect" in flags and "--planner" not in flags
     assert any("smc_ess" in r for r in metrics(d)) == smc
+    # in evaluations, SMC (the default planner) logs it whoever collected
+    assert any("eval_smc_ess" in r for r in metrics(d)) == ("--planner" not in flags)
 
 
 def test_joint_units_on_humanoid(tmp_path):
