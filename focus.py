@@ -481,8 +481,7 @@ class Focus(nn.Module):
         # BEGIN ASSIGNMENT imagine
         H, N_c = self.cfg.horizon, self.n_c
         state = start
-        feats, values, rewards, conts, prompts, stds = [wm.rssm.feat(state)], [], [], [], [], []
-        values.append(self.value(feats[0]))
+        feats, prompts, stds = [wm.rssm.feat(state)], [], []
         first = {}
         for t in range(H):
             # NOTE (not in the paper): both policies see sg(s_t), as in DreamerV3 and dreamerv3-torch
@@ -534,15 +533,15 @@ class Focus(nn.Module):
                     # at bench.py's fixed size).
                     state = wm.rssm.imagine_step(state, take(action, best), sample=take(nxt["stoch"], best))
             feats.append(wm.rssm.feat(state))
-            values.append(self.value(feats[-1]))
-            # NOTE (not in the paper): reward and continue are predicted for the chosen candidate
-            # only; the others' rewards are never used.
-            rewards.append(wm.reward.mean(feats[-1]))
-            conts.append(wm.cont_prob(feats[-1]))
             prompts.append(None if u is None else take(u, best).detach())
-        traj = {"feat": torch.stack(feats), "value": torch.stack(values),
-                "reward": torch.stack(rewards), "cont": torch.stack(conts),
-                "u": None if prompts[0] is None else torch.stack(prompts)}
+        # line 14's record of v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}), for all H steps at once: nothing in the
+        # loop reads them, and one call of each head on [H+1, N] rows costs a fifteenth of the small
+        # operations of H + 1 calls on [N] rows (the same values, row by row)
+        # NOTE (not in the paper): reward and continue are predicted for the chosen candidates only;
+        # the others' rewards are never used.
+        feat = torch.stack(feats)                                                     # [H+1, N, F]
+        traj = {"feat": feat, "value": self.value(feat), "reward": wm.reward.mean(feat[1:]),
+                "cont": wm.cont_prob(feat[1:]), "u": None if prompts[0] is None else torch.stack(prompts)}
         if self.use_prompt and N_c > 1:
             # NOTE (not in the paper): with --div_std detach (the tiny preset's default), L_div's KLs
             # see the std as a constant, so that the diversity term moves the means only. Maximising

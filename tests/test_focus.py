@@ -704,15 +704,18 @@ def test_imagination_keeps_the_candidate_with_highest_value():
 
     def recording_value(feat):
         v = real_value(feat)
-        calls.append((feat.detach().clone(), v.detach().clone()))
+        calls.append((feat.detach().clone(), v.detach().clone(), v.requires_grad))
         return v
     agent.value = recording_value
     start = flat_start(post)
     traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
     N = start["deter"].shape[0]
-    step_calls = [c for c in calls if c[0].dim() == 3]          # the [N_c, N, F] candidate evaluations
+    step_calls = [c for c in calls if not c[2]]     # the [N_c, N, F] candidate evaluations, without gradient
     assert len(step_calls) == cfg.horizon
-    for t, (feat_c, v_c) in enumerate(step_calls):
+    # and one call with gradient, on the kept states s_0 .. s_H: the values the return is made of
+    (record,) = [c for c in calls if c[2]]
+    assert torch.equal(record[0], traj["feat"].detach()) and torch.equal(record[1], traj["value"].detach())
+    for t, (feat_c, v_c, _) in enumerate(step_calls):
         assert v_c.shape == (cfg.n_c, N)
         best = v_c.argmax(0)
         torch.testing.assert_close(traj["value"][t + 1].detach(), v_c.max(0).values)
