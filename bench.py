@@ -534,32 +534,38 @@ def final_returns(logs, task, name, steps=50_000):
     return dict(sorted(out.items()))
 
 
-def ratio_with_error(top, bottom):
+def ratio_with_error(top, bottom, paired=False):
     """(r, se(r)) for r = mean(top) / mean(bottom) over independent seeds, by the delta method:
     se(r)^2 = (se_top / mean_bottom)^2 + (r * se_bottom / mean_bottom)^2, se = sample std / sqrt(n)
     (the same as r^2 [(se_top / mean_top)^2 + (se_bottom / mean_bottom)^2], without dividing by mean_top).
+    paired: top[i] and bottom[i] are one run measured two ways (the same checkpoint acting with and without
+    planning), so what they share cancels: se(r) = se(top_i - r * bottom_i) / mean_bottom, the delta method
+    for a ratio of paired means.
     With 3 seeds a side this is a rough guide: it says how far apart two means must be to mean anything."""
     se = lambda xs: statistics.stdev(xs) / math.sqrt(len(xs))
     a, b = statistics.fmean(top), statistics.fmean(bottom)
     r = a / b
+    if paired:
+        return r, se([x - r * y for x, y in zip(top, bottom, strict=True)]) / b
     return r, math.hypot(se(top) / b, r * se(bottom) / b)
 
 
 def bench_targets(args):
     table = [f"`python bench.py targets --logs {args.logs}`: final returns of the 50K-frame runs in {args.logs}/sweep and alone "
              "(reacher_easy on 20 evaluation episodes where reacher_eval20/ has them), mean +- population std over "
-             "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std). Bold: at or "
+             "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std; paired, seed by seed, "
+             "where both sides are the same runs). Bold: at or "
              "above the row's target (the published return for the flat rows, 0.95 for FOCUS / flat, 1 for planning).", "",
              "| | " + " | ".join(args.tasks) + " |", "|" + " --- |" * (len(args.tasks) + 1),
              "| DreamerV3 published at 50K (the flat target) | "
              + " | ".join(f"about {PUBLISHED_50K[t]}" if t in PUBLISHED_50K else "not quoted" for t in args.tasks) + " |"]
     names = {n for _, n in TARGET_ROWS} | {n for _, top, bottom, _ in TARGET_RATIOS for n in (top, bottom)}
-    finals = {(task, n): list(final_returns(args.logs, task, n).values()) for task in args.tasks for n in names}
+    finals = {(task, n): final_returns(args.logs, task, n) for task in args.tasks for n in names}
     out = {}
     for label, name in TARGET_ROWS:
         cells = []
         for task in args.tasks:
-            xs = finals[task, name]
+            xs = list(finals[task, name].values())
             cell = f"{mean_std(xs)} ({len(xs)})" if xs else "not run"
             met = xs and name.startswith("flat") and statistics.fmean(xs) >= PUBLISHED_50K.get(task, math.inf)
             cells.append(f"**{cell}**" if met else cell)
@@ -570,10 +576,13 @@ def bench_targets(args):
         cells = []
         for task in args.tasks:
             a, b = finals[task, top], finals[task, bottom]
+            paired = bottom.partition(":")[0] == top      # NAME / NAME:policy: the same runs, seed by seed
+            if paired:
+                a, b = ({seed: x[seed] for seed in a.keys() & b.keys()} for x in (a, b))
             if len(a) < 2 or len(b) < 2:
                 cells.append("")
                 continue
-            r, se = ratio_with_error(a, b)
+            r, se = ratio_with_error([a[k] for k in sorted(a)], [b[k] for k in sorted(b)], paired)
             cells.append(f"**{r:.2f} +- {se:.2f}**" if r >= target else f"{r:.2f} +- {se:.2f}")
             out[f"{task}/{top}/{bottom}"] = {"ratio": round(r, 3), "se": round(se, 3)}
         table.append(f"| {label} | " + " | ".join(cells) + " |")

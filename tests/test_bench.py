@@ -219,6 +219,21 @@ def test_targets_reads_the_same_checkpoints_acting_with_the_policy(tmp_path):
     assert bench.final_returns(logs, "walker_stand", "flat_tr64:policy") == {1: 9.0}
 
 
+def test_a_ratio_of_the_same_runs_measured_two_ways_has_the_paired_error():
+    """SMC / policy on the same checkpoints: the delta method on the paired differences top_i - r bottom_i,
+    written out; smaller than treating the two sides as independent seeds when the runs' spread is shared."""
+    top, bottom = [413.5, 695.0, 533.4], [380.0, 715.3, 535.4]
+    r = sum(top) / sum(bottom)
+    d = [x - r * y for x, y in zip(top, bottom)]
+    d_mean = sum(d) / 3
+    se = math.sqrt(sum((x - d_mean) ** 2 for x in d) / 2) / math.sqrt(3) / (sum(bottom) / 3)
+    r_p, se_p = bench.ratio_with_error(top, bottom, paired=True)
+    assert r_p == pytest.approx(r) and se_p == pytest.approx(se)
+    assert se_p < bench.ratio_with_error(top, bottom)[1] / 3
+    with pytest.raises(ValueError):     # pairs: one value each side per run
+        bench.ratio_with_error(top, bottom[:2], paired=True)
+
+
 def test_targets_refuses_a_seed_logged_twice(tmp_path):
     for sub in ("sweep", "alone"):
         (tmp_path / sub).mkdir()
