@@ -92,7 +92,7 @@ def test_every_field_is_a_flag(tmp_path):
     """Give every Config field a non-default value on the command line; each must land in the Config."""
     strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
                    preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
-                   div_cst_norm="sum", candidate_action="resample", div_std="detach", div_cst_prompt_grad="none",
+                   div_cst_norm="sum", candidate_action="keep", div_std="unit", div_cst_prompt_grad="none",
                    prompt_input_init="zero", div_cst_indicator="constant", action_clip_grad="clip",
                    collect="planner")
     argv, want = [], {}
@@ -111,6 +111,8 @@ def test_every_field_is_a_flag(tmp_path):
             argv += [f"--{f.name}", v]
         want[f.name] = v
     assert set(want) == {f.name for f in dataclasses.fields(Config)}
+    # every one of them differs from its default (but the device: cuda is not there to ask for in the tests)
+    assert [f.name for f in dataclasses.fields(Config) if want[f.name] == f.default] == ["device"]
     cfg, _ = parse_args(argv)
     assert dataclasses.asdict(cfg) == want
 
