@@ -104,7 +104,7 @@ def test_every_field_is_a_flag(tmp_path):
             v = 1 if f.name == "n_c" else f.default + 1  # preference=off requires n_c=1
             argv += [f"--{f.name}", str(v)]
         elif f.type is float:
-            v = f.default / 2
+            v = f.default / 2 if f.default else 0.5     # a default of 0 (repval_scale) halves to itself
             argv += [f"--{f.name}", repr(v)]
         else:
             v = strings[f.name]
