@@ -334,10 +334,11 @@ def test_each_ablation_flag_runs(tmp_path, flags):
     assert any("wm_loss" in r for r in metrics(d))
     # only SMC draws among weighted particles, and it logs their effective sample size with the episodes it
     # collected: the other planners, and SMC acting in evaluations only (--collect policy, the default), log none
-    smc = "--collect" in flags and "--planner" not in flags
-    assert any("smc_ess" in r for r in metrics(d)) == smc
-    # in evaluations, SMC (the default planner) logs it whoever collected
-    assert any("eval_smc_ess" in r for r in metrics(d)) == ("--planner" not in flags)
+    value = lambda flag, default: flags[flags.index(flag) + 1] if flag in flags else default
+    smc = value("--planner", "smc") == "smc"
+    assert any("smc_ess" in r for r in metrics(d)) == (smc and value("--collect", "policy") == "planner")
+    # in evaluations, SMC logs it whoever collected
+    assert any("eval_smc_ess" in r for r in metrics(d)) == smc
 
 
 def test_joint_units_on_humanoid(tmp_path):
