@@ -535,8 +535,8 @@ class Focus(nn.Module):
             feats.append(wm.rssm.feat(state))
             prompts.append(None if u is None else take(u, best).detach())
         # line 14's record of v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}), for all H steps at once: nothing in the
-        # loop reads them, and one call of each head on [H+1, N] rows costs a fifteenth of the small
-        # operations of H + 1 calls on [N] rows (the same values, row by row)
+        # loop reads them, and one call of each head on the [H+1, N] kept states replaces H + 1 calls on
+        # [N] rows, with as many fewer small operations (the same values, row by row)
         # NOTE (not in the paper): reward and continue are predicted for the chosen candidates only;
         # the others' rewards are never used.
         feat = torch.stack(feats)                                                     # [H+1, N, F]
