@@ -419,6 +419,8 @@ SWEEP_SETS = {
     # collecting with the policy, planning at evaluation only (--collect policy): trains bit for bit as the
     # no-planning set of the same seed (evaluations draw from a generator of their own); its evaluations use SMC
     "focus_tr64_retnorm_s64_collect_policy": at_64("--collect", "policy"),
+    # the defaults with L_div and L_cst off until the returns spread (finger_spin seed 0's prefill holds no reward)
+    "focus_tr64_retnorm_s64_collect_policy_gate": at_64("--collect", "policy", "--div_cst_gate", "true"),
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the flat variant collecting with its policy and evaluated through SMC: trains bit for bit as the set above

@@ -273,11 +273,12 @@ def make_plots(logdir, unit_names, trace=None):
     # Training episodes report it only when SMC collects (--collect planner); evaluations whenever SMC evaluates.
     ess_curves = {"smc_ess": "SMC effective sample size / N_p, training (episode median)",
                   "eval_smc_ess": "SMC effective sample size / N_p, evaluation (median)"}
-    for key, label in ess_curves.items():
-        if any(key in r for r in rows):
-            n_p = config.load_config(logdir / "config.json").n_p
-            frames, ess = curve(key)
-            policy[label] = (frames, [e / n_p for e in ess])
+    logged = [key for key in ess_curves if any(key in r for r in rows)]
+    n_p = config.load_config(logdir / "config.json").n_p if logged else None
+    for key in logged:
+        label = ess_curves[key]
+        frames, ess = curve(key)
+        policy[label] = (frames, [e / n_p for e in ess])
     plots.line_plot(policy,
                     "Policy: action std, |mean|, share of units selected; SMC's effective sample size", "env frames", "",
                     logdir / "plots" / "policy.png")
