@@ -446,6 +446,10 @@ SWEEP_SETS = {
 # does not name --collect ran with its planner collecting, as Algorithm 1 does, and keeps doing so.
 SWEEP_SETS = {name: flags if name in ("defaults", "flat") else _pinned({"--collect": "planner"}, flags)
               for name, flags in SWEEP_SETS.items()}
+# The gate on L_div and L_cst (--div_cst_gate) is a tiny default since every set above was run: each of them that
+# does not name it ran without it, and keeps doing so (it does nothing for the flat sets, which have no L_div, L_cst).
+SWEEP_SETS = {name: flags if name in ("defaults", "flat") else _pinned({"--div_cst_gate": "false"}, flags)
+              for name, flags in SWEEP_SETS.items()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -463,13 +467,16 @@ TARGET_ROWS = [
     ("flat, train_ratio 64, 128 starts", "flat_tr64"),
     ("flat, train_ratio 32, 128 starts (the previous defaults)", "flat_wm1e3"),
     ("flat, train_ratio 32, 128 starts, --critic_lr 1e-3", "flat_critic1e3"),
-    ("FOCUS, defaults (collecting with the policy, SMC at evaluation; train_ratio 64, 64 starts, / S)",
+    ("FOCUS, defaults (collecting with the policy, SMC at evaluation; train_ratio 64, 64 starts, / S, L_div and L_cst gated)",
+     "focus_tr64_retnorm_s64_collect_policy_gate"),
+    ("FOCUS, defaults, the same checkpoints acting with the policy alone (no planning)",
+     "focus_tr64_retnorm_s64_collect_policy_gate:policy"),
+    ("FOCUS, the defaults without the gate (--div_cst_gate false; the defaults before it)",
      "focus_tr64_retnorm_s64_collect_policy"),
     ("FOCUS, collecting with SMC (Algorithm 1 line 18; the defaults before the policy collected)", "focus_tr64_retnorm_s64"),
-    ("FOCUS, defaults, the same checkpoints acting with the policy alone (no planning)",
+    ("FOCUS without the gate, the same checkpoints acting with the policy alone (no planning)",
      "focus_tr64_retnorm_s64_collect_policy:policy"),
-    ("FOCUS, trained and evaluated without planning", "focus_tr64_retnorm_s64_no_planning"),
-    ("FOCUS, defaults with --div_cst_gate true", "focus_tr64_retnorm_s64_collect_policy_gate"),
+    ("FOCUS, trained and evaluated without planning (without the gate)", "focus_tr64_retnorm_s64_no_planning"),
     ("FOCUS, collecting with SMC, --div_cst_gate true", "focus_tr64_retnorm_s64_gate"),
     ("FOCUS, collecting with SMC, SMC's log w / S (--smc_retnorm true)", "focus_tr64_retnorm_s64_smcnorm"),
     ("FOCUS, collecting with SMC drawing uniformly (--smc_temp 1e9)", "focus_tr64_retnorm_s64_smc_uniform"),
@@ -482,13 +489,14 @@ TARGET_ROWS = [
 ]
 # (label, numerator set, denominator set, target): FOCUS / flat >= 0.95, with planning / without >= 1
 TARGET_RATIOS = [
-    ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64_collect_policy", "flat_tr64_s64_collect_policy", 0.95),
+    ("FOCUS / flat, defaults", "focus_tr64_retnorm_s64_collect_policy_gate", "flat_tr64_s64_collect_policy", 0.95),
     ("FOCUS with planning / without, defaults (the same checkpoints: planning at evaluation only)",
+     "focus_tr64_retnorm_s64_collect_policy_gate", "focus_tr64_retnorm_s64_collect_policy_gate:policy", 1.0),
+    ("FOCUS / flat, FOCUS without the gate", "focus_tr64_retnorm_s64_collect_policy", "flat_tr64_s64_collect_policy", 0.95),
+    ("FOCUS with planning / without, without the gate (the same checkpoints)",
      "focus_tr64_retnorm_s64_collect_policy", "focus_tr64_retnorm_s64_collect_policy:policy", 1.0),
-    ("FOCUS with planning, defaults / trained and evaluated without planning", "focus_tr64_retnorm_s64_collect_policy",
-     "focus_tr64_retnorm_s64_no_planning", 1.0),
-    ("FOCUS / flat, defaults, FOCUS with --div_cst_gate true", "focus_tr64_retnorm_s64_collect_policy_gate",
-     "flat_tr64_s64_collect_policy", 0.95),
+    ("FOCUS with planning, without the gate / trained and evaluated without planning (both without the gate)",
+     "focus_tr64_retnorm_s64_collect_policy", "focus_tr64_retnorm_s64_no_planning", 1.0),
     ("FOCUS / flat, both collecting with SMC", "focus_tr64_retnorm_s64", "flat_tr64_s64", 0.95),
     ("FOCUS collecting with SMC / without planning", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_planning", 1.0),
     ("FOCUS collecting with SMC's log w / S, / without planning", "focus_tr64_retnorm_s64_smcnorm", "focus_tr64_retnorm_s64_no_planning", 1.0),

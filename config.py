@@ -167,15 +167,17 @@ class Config:
     # weights that all prompts share) drives pi_phi2's tanh mean to the edge of the action box: |mean| 0.27 ->
     # 0.96 in 100 updates of an untrained world model at finger_spin's sizes, 0.26 without L_div and L_cst
     # (`python bench.py noreward`). Saturated, the policy pushes one corner of the box at every state and its
-    # tanh passes almost no gradient: on finger_spin (sparse reward, not tuned on) FOCUS seed 0 saw a reward in 2
-    # of its first 37 episodes and scored 0 at 50K, the flat variant saw one from its 4th and scored 329
-    # (results/sweep.md). With div_cst_gate, L_div and L_cst are weighted by min(1, P95 - P5) of the returns
-    # (ReturnNorm's EMAs): 0 while no return differs from another, 1 (Eq. 5's weight) once they spread by at
-    # least 1. On finger_spin (3 seeds): 340.3 +- 72.1 against 229.3 +- 174.3 at the defaults (flat 365.4 +- 53.0).
-    # Where rewards come early it is open within the first 60-310 updates and changes nothing resolved: walker_stand
-    # 451.5 +- 112.0 (3 seeds) against 575.9 +- 84.2 (5; lower than the same seed on 3 of 3), reacher_easy 568.9 +-
-    # 293.8 against 362.9 +- 176.5, cartpole_balance 519.3 +- 102.8 against 602.8 +- 85.8. An option, off.
-    div_cst_gate: bool = field(default=False, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
+    # tanh passes almost no gradient: on finger_spin (sparse reward, not tuned on) FOCUS seed 0's random prefill
+    # held no reward, |mean| was 0.99 from 8K frames on, none of its 50 training episodes earned a reward and it
+    # scored 0 at 50K (the flat variant 355.3; results/sweep.md). So the tiny preset weighs L_div and L_cst by
+    # min(1, P95 - P5) of the returns (ReturnNorm's EMAs): 0 while no return differs from another, 1 (Eq. 5's
+    # weight) once they spread by at least 1. At the tiny defaults (50K frames, SMC at evaluation), with / without
+    # it on the same seeds: finger_spin seed 0 352.0 / 0.0 (flat 355.3). Where rewards come early
+    # it is fully open within the first 190-440 updates and changes nothing resolved (seeds 0-2): walker_stand
+    # 592.8 / 586.9, cartpole_balance 625.9 / 596.7, reacher_easy 589.4 / 547.3 (20 episodes; results/README.md).
+    # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
+    # and higher on finger_spin's, 340.3 against 229.3: results/sweep.md.) False (the paper preset) is Eq. 5 as printed.
+    div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
@@ -232,7 +234,7 @@ PRESETS = {
         # DreamerV3's rates and discount (tuned for 10^4-10^6 updates; the tiny preset makes ~5,900 in 50K frames)
         wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5, gamma=1 - 1 / 333,
         # Algorithm 1 line 14, Eq. 3 and Eq. 5 as printed (the tiny preset's departures are measured at its size only)
-        candidate_action="keep", div_std="grad", div_cst_retnorm=False,
+        candidate_action="keep", div_std="grad", div_cst_retnorm=False, div_cst_gate=False,
         collect="planner",   # Algorithm 1 line 18: the planner acts while training too
         # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
         # a policy step is 2 frames, so 256 replayed steps per frame.

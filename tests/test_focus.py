@@ -162,8 +162,9 @@ def critic_loss_literal(logits, target, slow_target, weight, bins, slow_scale):
 def small_cfg(**kw):
     # Algorithm 1 line 14 and Eq. 3 as printed unless a test asks for the tiny preset's departures
     # (--candidate_action resample, --div_std detach): the tests below check the printed equations.
+    # L_div and L_cst weighted 1 as Eq. 5 prints it, not by the tiny preset's gate (--div_cst_gate).
     base = dict(deter=32, hidden=32, stoch_groups=4, stoch_classes=4, horizon=5, imag_starts=0,
-                n_c=4, batch_size=4, batch_length=8, candidate_action="keep", div_std="grad")
+                n_c=4, batch_size=4, batch_length=8, candidate_action="keep", div_std="grad", div_cst_gate=False)
     base.update(kw)
     return dataclasses.replace(Config(), **base)
 
@@ -1765,12 +1766,12 @@ def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_
 
     gated, p_gated = one_update(div_cst_gate=True)
     off, p_off = one_update(div_scale=0.0, cst_scale=0.0)
-    plain, p_plain = one_update()
+    plain, p_plain = one_update(div_cst_gate=False)
     assert abs(gated["imag_return"]) < 1e-4 and gated["L_div"] != 0.0   # returns 0, L_div itself is not
     gap = lambda ps, qs: max((a - b).abs().max().item() for a, b in zip(ps, qs))
     assert gap(p_gated, p_off) < 1e-7 < 1e-5 < gap(p_gated, p_plain)   # without the gate L_div moves the policy
     spread_gated, p_sg = one_update(spread=2.0, div_cst_gate=True)
-    spread_plain, p_sp = one_update(spread=2.0)
+    spread_plain, p_sp = one_update(spread=2.0, div_cst_gate=False)
     assert all(torch.equal(a, b) for a, b in zip(p_sg, p_sp)) and spread_gated["actor_loss"] == spread_plain["actor_loss"]
     # the metric says what the gate gave: about 0 with every return 0, 1 once they spread (absent without the gate)
     assert gated["div_cst_gate"] < 1e-6 and spread_gated["div_cst_gate"] == 1.0 and "div_cst_gate" not in plain
