@@ -48,12 +48,13 @@ def test_defaults_are_tiny_preset():
 
 def test_tiny_departs_from_line_14_and_eq_3_and_the_paper_preset_keeps_them():
     """The tiny preset resamples the kept candidate's action, detaches L_div's std, divides L_div, L_cst
-    by the return scale and collects with the policy (the NOTEs in config.py); the paper preset keeps Algorithm 1
-    lines 14 and 18, Eq. 3 and Eq. 5 as printed."""
+    by the return scale, gates them until the returns spread and collects with the policy (the NOTEs in config.py);
+    the paper preset keeps Algorithm 1 lines 14 and 18, Eq. 3 and Eq. 5 as printed."""
     tiny, _ = parse_args([])
     paper, _ = parse_args(["--config", "paper"])
     assert (tiny.candidate_action, tiny.div_std, tiny.div_cst_retnorm, tiny.collect) == ("resample", "detach", True, "policy")
     assert (paper.candidate_action, paper.div_std, paper.div_cst_retnorm, paper.collect) == ("keep", "grad", False, "planner")
+    assert tiny.div_cst_gate and not paper.div_cst_gate
 
 
 def test_paper_preset():
