@@ -419,7 +419,8 @@ SWEEP_SETS = {
     # collecting with the policy, planning at evaluation only (--collect policy): trains bit for bit as the
     # no-planning set of the same seed (evaluations draw from a generator of their own); its evaluations use SMC
     "focus_tr64_retnorm_s64_collect_policy": at_64("--collect", "policy"),
-    # the defaults with L_div and L_cst off until the returns spread (finger_spin seed 0's prefill holds no reward)
+    # the above with L_div and L_cst off until the returns spread (finger_spin seed 0's prefill holds no reward): the
+    # tiny defaults since f6d4b07
     "focus_tr64_retnorm_s64_collect_policy_gate": at_64("--collect", "policy", "--div_cst_gate", "true"),
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
@@ -442,13 +443,12 @@ SWEEP_SETS = {
     "focus_clip": at_32("--action_clip_grad", "clip"),
     "flat_clip": at_32("--preference", "off", "--action_clip_grad", "clip"),
 }
-# The tiny preset collects with the policy since the sets above were run (config.py, --collect); each of them that
-# does not name --collect ran with its planner collecting, as Algorithm 1 does, and keeps doing so.
-SWEEP_SETS = {name: flags if name in ("defaults", "flat") else _pinned({"--collect": "planner"}, flags)
-              for name, flags in SWEEP_SETS.items()}
-# The gate on L_div and L_cst (--div_cst_gate) is a tiny default since every set above was run: each of them that
-# does not name it ran without it, and keeps doing so (it does nothing for the flat sets, which have no L_div, L_cst).
-SWEEP_SETS = {name: flags if name in ("defaults", "flat") else _pinned({"--div_cst_gate": "false"}, flags)
+# Two tiny defaults came after the sets above were run: the policy collects (config.py, --collect) and L_div, L_cst
+# are gated until the returns spread (--div_cst_gate). Each set that does not name one of them ran with its planner
+# collecting, as Algorithm 1 does, and without the gate, and keeps doing so (the gate does nothing for the flat sets,
+# which have no L_div, L_cst).
+SWEEP_SETS = {name: flags if name in ("defaults", "flat")
+              else _pinned({"--collect": "planner", "--div_cst_gate": "false"}, flags)
               for name, flags in SWEEP_SETS.items()}
 
 
