@@ -267,8 +267,9 @@ def test_sigint_or_sigterm_leaves_a_loadable_checkpoint(tmp_path, signum):
     log = open(tmp_path / "stderr.txt", "w+")
     # SIGINT ignored in the child, as in a run started in the background (`nohup python train.py ... &`):
     # train.py must still stop on it
+    # --log_every 10: the first logged update, which the loop below waits for, comes after 10 updates, not 100
     proc = subprocess.Popen([sys.executable, "train.py", *SMALL, "--logdir", str(d), "--steps", "100000",
-                             "--prefill", "200", "--eval_every", "100000"],
+                             "--prefill", "200", "--eval_every", "100000", "--log_every", "10"],
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=log, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
