@@ -174,7 +174,7 @@ class Config:
     # weight) once they spread by at least 1. At the tiny defaults (50K frames, SMC at evaluation), with / without
     # it on the same seeds: finger_spin seed 0 352.0 / 0.0, seed 1 261.3 / 259.7 (flat 355.3 on seed 0). Where
     # rewards come early it is fully open within the first few hundred updates and changes nothing resolved:
-    # walker_stand 569.6 / 670.1 (5 seeds; lower on 4, by -100.6 +- 71.6), cartpole_balance 625.9 / 596.7 (3),
+    # walker_stand 569.6 / 670.1 (5 seeds; lower on 4, by -100.6 +- 70.2), cartpole_balance 625.9 / 596.7 (3),
     # reacher_easy 589.2 / 626.9 (5, 20 episodes; results/README.md, results/sweep.md).
     # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
     # and higher on finger_spin's, 340.3 against 229.3: results/sweep.md.) False (the paper preset) is Eq. 5 as printed.
