@@ -173,9 +173,11 @@ class Config:
     # min(1, P95 - P5) of the returns (ReturnNorm's EMAs): 0 while no return differs from another, 1 (Eq. 5's
     # weight) once they spread by at least 1. At the tiny defaults (50K frames, SMC at evaluation), with / without
     # it on the same seeds: finger_spin seed 0 352.0 / 0.0, seed 1 261.3 / 259.7 (flat 355.3 on seed 0). Where
-    # rewards come early it is fully open within the first few hundred updates and changes nothing resolved:
-    # walker_stand 569.6 / 670.1 (5 seeds; lower on 4, by -100.6 +- 70.2), cartpole_balance 625.9 / 596.7 (3),
-    # reacher_easy 589.2 / 626.9 (5, 20 episodes; results/README.md, results/sweep.md).
+    # rewards come early it is fully open within the first few hundred updates (walker_stand: from update 312 of
+    # 5,937), yet walker_stand is lower with it: 536.2 / 623.1 (8 seeds; lower on 6, by -86.9 +- 44.4 paired, about
+    # two standard errors; if real, it comes from those first updates; FOCUS / flat 1.00 with it); cartpole_balance
+    # 625.9 / 596.7 (3), reacher_easy 589.2 / 626.9 (5, 20 episodes), cheetah_run seed 0 213.6 / 151.0
+    # (results/README.md, results/sweep.md).
     # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
     # and higher on finger_spin's, 340.3 against 229.3: results/sweep.md.) False (the paper preset) is Eq. 5 as printed.
     div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
