@@ -162,9 +162,10 @@ class Config:
     # 523.3 / 488.4 without it (walker_stand's spread 181 -> 104). At the tiny defaults (64 with 64 starts) with
     # it: 575.9 / 602.8 / 362.9 (5 seeds each); not measured there without it.
     div_cst_retnorm: bool = field(default=True, metadata={"help": "divide L_div, L_cst by the return scale S too, as the return (Eq. 5 weighs them 1:1 against V^lambda); false = Eq. 5 beside the normalised return"})
-    # NOTE (not in the paper): before the first reward every imagined return is 0, so Eq. 5's actor loss is
-    # L_div + L_cst - eta * H alone, and L_div (a KL against the detached other prompt's policy, maximised through
-    # weights that all prompts share) drives pi_phi2's tanh mean to the edge of the action box: |mean| 0.27 ->
+    # NOTE (not in the paper): before the first reward every imagined return is 0 or nearly (their P95 - P5 spread
+    # 3e-7 to 3e-3 on finger_spin's seeds 0-1), so Eq. 5's actor loss is L_div + L_cst - eta * H alone, and L_div
+    # (a KL against the detached other prompt's policy, maximised through weights that all prompts share) drives
+    # pi_phi2's tanh mean to the edge of the action box: |mean| 0.27 ->
     # 0.96 in 100 updates of an untrained world model at finger_spin's sizes, 0.26 without L_div and L_cst
     # (`python bench.py noreward`). Saturated, the policy pushes one corner of the box at every state and its
     # tanh passes almost no gradient: on finger_spin (sparse reward, not tuned on) FOCUS seed 0's random prefill
@@ -180,7 +181,7 @@ class Config:
     # (results/README.md, results/sweep.md).
     # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
     # and higher on finger_spin's, 340.3 against 229.3: results/sweep.md.) False (the paper preset) is Eq. 5 as printed.
-    div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0)"})
+    div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0 or nearly)"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
