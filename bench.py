@@ -143,7 +143,7 @@ def gflop_per_update(cfg, device="cpu"):
     with FlopCounterMode(display=False) as wm_count:
         post, _ = wm.update(batch)
     with FlopCounterMode(display=False) as ac_count:
-        agent.update(wm, post, torch.Generator(device=device).manual_seed(0), replay=batch)
+        agent.update(wm, post, torch.Generator(device=device).manual_seed(0), replay=batch, rewarded=True)
     return wm_count.get_total_flops() / 1e9, ac_count.get_total_flops() / 1e9
 
 
@@ -407,7 +407,7 @@ SWEEP_SETS = {
     # Fig. 5a's "w/o planning" at the same flags: does planning pay at 64 with 64 starts?
     "focus_tr64_retnorm_s64_no_planning": at_64("--planner", "policy"),
     # L_div and L_cst off until the returns spread (finger_spin), and off altogether (bench.py noreward)
-    "focus_tr64_retnorm_s64_gate": at_64("--div_cst_gate", "true"),
+    "focus_tr64_retnorm_s64_gate": at_64("--div_cst_gate", "true", "--div_cst_gate_by", "spread"),
     "focus_tr64_retnorm_s64_no_div_cst": at_64("--div_scale", "0", "--cst_scale", "0"),
     # SMC's log-weights divided by the actor's return scale S (--smc_retnorm): is the cost of training with SMC
     # Eq. 6's raw-unit greediness, which grows with the critic's values over a run?
@@ -421,7 +421,12 @@ SWEEP_SETS = {
     "focus_tr64_retnorm_s64_collect_policy": at_64("--collect", "policy"),
     # the above with L_div and L_cst off until the returns spread (finger_spin seed 0's prefill holds no reward): the
     # tiny defaults since f6d4b07
-    "focus_tr64_retnorm_s64_collect_policy_gate": at_64("--collect", "policy", "--div_cst_gate", "true"),
+    "focus_tr64_retnorm_s64_collect_policy_gate": at_64("--collect", "policy", "--div_cst_gate", "true",
+                                                        "--div_cst_gate_by", "spread"),
+    # the gate opened by the replay's first non-zero reward instead of the returns' spread: on a dense-reward task
+    # it is open from the first update (the set without the gate, bit for bit); on a sparse one, shut until then
+    "focus_tr64_retnorm_s64_collect_policy_gate_reward": at_64("--collect", "policy", "--div_cst_gate", "true",
+                                                               "--div_cst_gate_by", "reward"),
     # the flat variant acting with its policy, as DreamerV3 does (the sets above act through SMC)
     "flat_tr64_s64_no_planning": ["--preference", "off", "--planner", "policy", "--train_ratio", "64", "--imag_starts", "64"],
     # the flat variant collecting with its policy and evaluated through SMC: trains bit for bit as the set above
@@ -939,7 +944,7 @@ def fit_actor_critic(cfg, wm, replay, env, updates, seed, progress=False):
     for _ in tqdm(range(updates), desc=f"acfit seed {seed}", disable=not progress, leave=False):
         batch = replay.sample(cfg.batch_size, cfg.batch_length, gens["cpu"])
         post = posterior_states(wm, batch, gens["model"])
-        history.append(agent.update(wm, post, gens["model"], replay=batch))
+        history.append(agent.update(wm, post, gens["model"], replay=batch, rewarded=replay.rewarded()))
     return agent, history
 
 
@@ -1050,7 +1055,7 @@ def bench_noreward(args):
         post = posterior_states(wm, batch, g)
         trace = []
         for i in range(args.updates + 1):
-            m = agent.update(wm, post, g)
+            m = agent.update(wm, post, g, rewarded=False)        # no reward yet, as the heads say
             assert abs(m["imag_return"]) < 1e-4, "the untrained heads should predict 0"
             if i % args.every == 0:
                 trace.append({"update": i, "mean_abs": m["action_mean_abs_start"], "std": m["action_std_start"],

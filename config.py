@@ -182,6 +182,11 @@ class Config:
     # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
     # and higher on finger_spin's, 340.3 against 229.3: results/sweep.md.) False (the paper preset) is Eq. 5 as printed.
     div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0 or nearly)"})
+    # NOTE (not in the paper): what opens the gate. "spread" (above) reads the imagined returns, and so ramps over the
+    # first few hundred updates even where every replayed step is rewarded (walker_stand: 0.12-0.17 at update 62).
+    # "reward" is 0 while no replayed step has a non-zero reward and 1 from the first one on: on a task whose reward is
+    # dense it is open from the first update, where the run is the run without the gate bit for bit.
+    div_cst_gate_by: str = field(default="spread", metadata={"help": "what opens --div_cst_gate: spread = min(1, P95 - P5) of the returns | reward = 1 once a replayed step has a non-zero reward, 0 before"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
     actor_lr: float = field(default=3e-4, metadata={"help": "actor (preference + interaction policy) Adam learning rate (paper preset: 3e-5)"})
@@ -262,6 +267,7 @@ CHOICES = {
     "prompt": ("bernoulli", "gumbel_topk"),
     "planner": ("smc", "cem", "mppi", "policy"),
     "collect": ("planner", "policy"),
+    "div_cst_gate_by": ("spread", "reward"),
     "div_cst_norm": ("mean", "sum"),
     "div_cst_prompt_grad": ("both", "div", "none"),
     "prompt_input_init": ("torch", "zero"),

@@ -604,13 +604,18 @@ class Focus(nn.Module):
         return normal_entropy(std)                                             # [H, N]
         # END ASSIGNMENT actor_loss
 
-    def update(self, wm, post, generator=None, replay=None):
+    def update(self, wm, post, generator=None, replay=None, rewarded=None):
         """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...].
 
-        replay: the world model's batch (its reward, cont, is_first [B, T]), for --repval_scale > 0."""
+        replay: the world model's batch (its reward, cont, is_first [B, T]), for --repval_scale > 0.
+        rewarded: whether the replay buffer holds a non-zero reward (Replay.rewarded()), for --div_cst_gate_by reward."""
         cfg = self.cfg
         if cfg.repval_scale > 0 and replay is None:
             raise ValueError("--repval_scale > 0 trains the critic on the replayed rewards too: pass the batch as replay=")
+        gate_by_reward = cfg.div_cst_gate and cfg.div_cst_gate_by == "reward"
+        if gate_by_reward and rewarded is None:
+            raise ValueError("--div_cst_gate_by reward opens the gate at the replay's first non-zero reward: "
+                             "pass replay.rewarded() as rewarded=")
         # NOTE (not in the paper): Algorithm 1 line 8 draws a fresh observation o_1 from the buffer; we
         # start from the posterior states of the world-model batch just trained on (DreamerV3), which
         # saves a second pass of the encoder and the filter.
@@ -634,7 +639,9 @@ class Focus(nn.Module):
             # NOTE (not in the paper): L_div and L_cst weighted by min(1, P95 - P5) of the returns, so that they
             # cannot act alone while every return is 0 (before the first reward), where L_div saturates
             # pi_phi2's tanh mean at the edge of the box (`bench.py noreward`; the NOTE at the flag in config.py)
-            gate = self.retnorm.spread().clamp(0.0, 1.0)
+            # (--div_cst_gate_by reward: 0 until a replayed step is rewarded, then 1; a Python float, so that an
+            # open gate leaves every number as without the gate)
+            gate = (1.0 if rewarded else 0.0) if gate_by_reward else self.retnorm.spread().clamp(0.0, 1.0)
             div_scale, cst_scale = div_scale * gate, cst_scale * gate
         loss_actor = actor_loss(ret, S, entropy, weight, traj["div"], traj["cst"], cfg.eta, div_scale,
                                 cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None,
@@ -694,7 +701,7 @@ class Focus(nn.Module):
             "action_mean_abs_start": traj["first"]["mean"].detach().abs().mean().item(),
         }
         if cfg.div_cst_gate:   # the weight the gate gave L_div and L_cst (1: open, as Eq. 5)
-            metrics["div_cst_gate"] = gate.item()
+            metrics["div_cst_gate"] = float(gate)
         if repval is not None:
             metrics["repval_loss"] = repval.item()
             metrics["replay_return"] = (rep_ret * rep_weight).sum().item() / max(rep_weight.sum().item(), 1.0)

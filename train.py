@@ -335,7 +335,7 @@ def update(cfg, wm, agent, replay, generators, device):
     t0 = time.perf_counter()
     post, metrics = wm.update(batch)                                   # lines 5-6
     t1 = time.perf_counter()
-    metrics.update(agent.update(wm, post, generators["model"], replay=batch))   # lines 7-16
+    metrics.update(agent.update(wm, post, generators["model"], replay=batch, rewarded=replay.rewarded()))  # lines 7-16
     t2 = time.perf_counter()
     for k, v in metrics.items():
         if isinstance(v, float) and not math.isfinite(v):

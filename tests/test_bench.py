@@ -256,9 +256,10 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
     these fields (a field missing from an old log predates its flag, whose "off" value is the code of then).
     "defaults" and "flat" are the two sets that follow the defaults by design; results/ names their commit."""
     before_the_flag = {"div_cst_retnorm": False, "div_std": "grad", "candidate_action": "keep", "collect": "planner",
-                       "div_cst_gate": False}
+                       "div_cst_gate": False, "div_cst_gate_by": "spread"}
     fields = ("train_ratio", "imag_starts", "div_cst_retnorm", "div_std", "candidate_action", "wm_lr", "actor_lr",
-              "critic_lr", "gamma", "horizon", "preference", "planner", "collect", "n_c", "div_cst_gate")
+              "critic_lr", "gamma", "horizon", "preference", "planner", "collect", "n_c", "div_cst_gate",
+              "div_cst_gate_by")
     logs = Path(__file__).resolve().parent.parent / "results" / "run_logs"
     checked = 0
     for path in sorted([*(logs / "sweep").glob("*-50k-s*.config.json"), *(logs / "alone").glob("*-50k-s*.config.json")]):
@@ -270,7 +271,7 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
         for field in fields:
             want = logged.get(field, before_the_flag.get(field))
             assert want is not None, (path.name, field)
-            if field in ("n_c", "div_cst_retnorm", "div_cst_gate") and cfg.preference == "off":
+            if field in ("n_c", "div_cst_retnorm", "div_cst_gate", "div_cst_gate_by") and cfg.preference == "off":
                 continue                        # N_c is 1 and there are no L_div, L_cst with the flat actor
             assert getattr(cfg, field) == want, (path.name, field, getattr(cfg, field), want)
         checked += 1

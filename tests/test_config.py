@@ -95,7 +95,7 @@ def test_every_field_is_a_flag(tmp_path):
                    preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
                    div_cst_norm="sum", candidate_action="keep", div_std="unit", div_cst_prompt_grad="none",
                    prompt_input_init="zero", div_cst_indicator="constant", action_clip_grad="clip",
-                   collect="planner")
+                   collect="planner", div_cst_gate_by="reward")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:
