@@ -1775,3 +1775,31 @@ def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_
     assert all(torch.equal(a, b) for a, b in zip(p_sg, p_sp)) and spread_gated["actor_loss"] == spread_plain["actor_loss"]
     # the metric says what the gate gave: about 0 with every return 0, 1 once they spread (absent without the gate)
     assert gated["div_cst_gate"] < 1e-6 and spread_gated["div_cst_gate"] == 1.0 and "div_cst_gate" not in plain
+
+
+def test_div_cst_gate_by_reward_is_shut_until_the_replay_is_rewarded_and_then_leaves_every_number_as_without_it():
+    """--div_cst_gate_by reward: the gate is 0 while the replay holds no non-zero reward (the update equals the one
+    with div_scale = cst_scale = 0, bit for bit) and 1 from the first one on (the update equals the one without the
+    gate, bit for bit: a dense-reward task trains as without the gate). It needs to be told which: no default."""
+    def one_update(rewarded=None, **flags):
+        cfg = small_cfg(**flags)
+        torch.manual_seed(0)
+        wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+        agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
+        batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
+        post, _ = wm.update(batch)          # a trained step, so that the returns are not all 0
+        m = agent.update(wm, post, torch.Generator().manual_seed(0), rewarded=rewarded)
+        return m, [p.detach().clone() for p in agent.parameters()]
+
+    same = lambda ps, qs: all(torch.equal(a, b) for a, b in zip(ps, qs))
+    shut, p_shut = one_update(False, div_cst_gate=True, div_cst_gate_by="reward")
+    off, p_off = one_update(div_scale=0.0, cst_scale=0.0)
+    opened, p_open = one_update(True, div_cst_gate=True, div_cst_gate_by="reward")
+    plain, p_plain = one_update(div_cst_gate=False)
+    assert same(p_shut, p_off) and shut["actor_loss"] == off["actor_loss"] and shut["L_div"] != 0.0
+    assert same(p_open, p_plain) and opened["actor_loss"] == plain["actor_loss"]
+    assert not same(p_shut, p_open)                   # the gate does something: L_div and L_cst move the policy
+    assert shut["div_cst_gate"] == 0.0 and opened["div_cst_gate"] == 1.0
+    with pytest.raises(ValueError, match="rewarded="):
+        one_update(None, div_cst_gate=True, div_cst_gate_by="reward")
+    one_update(None, div_cst_gate=True, div_cst_gate_by="spread")    # the spread gate reads the returns alone

@@ -179,6 +179,26 @@ def test_a_checkpoint_without_the_acting_generator_loads_one_without_another_doe
                 train.load_checkpoint(tmp_path / f"{missing}.pt", wm, agent, Replay(cfg.replay_capacity), g)
 
 
+def test_an_update_opens_the_reward_gate_from_the_replay(finished_run):
+    """train.update tells the agent whether the replay holds a non-zero reward (--div_cst_gate_by reward): a
+    replay of unrewarded episodes keeps L_div and L_cst shut, one rewarded step anywhere in it opens them."""
+    import dataclasses
+    import envs
+    cfg = dataclasses.replace(load_config(finished_run / "config.json"), div_cst_gate=True, div_cst_gate_by="reward")
+    env = envs.make_env(cfg.task, seed=0, **train.env_options(cfg))
+    wm, agent, _ = train.build(cfg, env)
+    env.close()
+    n = 2 * cfg.batch_length
+    ep = dict(obs=torch.randn(n, *env.obs_shape), action=torch.rand(n, env.action_dim) * 2 - 1, reward=torch.zeros(n),
+              is_first=torch.arange(n) == 0, cont=torch.ones(n))
+    replay = Replay(cfg.replay_capacity)
+    replay.add_episode(ep)
+    gens = lambda: {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator().manual_seed(1)}
+    assert train.update(cfg, wm, agent, replay, gens(), "cpu")["div_cst_gate"] == 0.0
+    replay.add_episode(dict(ep, reward=torch.zeros(n).index_fill(0, torch.tensor([n - 1]), 1.0)))
+    assert train.update(cfg, wm, agent, replay, gens(), "cpu")["div_cst_gate"] == 1.0
+
+
 def test_planner_stats_is_the_median_effective_sample_size_of_the_episode():
     rec = train.EpisodeRecorder(torch.zeros(3), 2)
     for ess in (64.0, 2.0, 5.0, 9.0):
