@@ -8,7 +8,8 @@ gradable: its marked tests really reach the blanked code, and only the code abov
 This file carries none of the assignment markers, on purpose: `pytest -m NAME` must never select it,
 or the pytest runs below would start themselves again. make_assignment.py does not copy it either.
 The subprocesses run only the marked tests (`-m`) and keep quiet (`-q`); the ladder below checks
-every assignment blank and solved with one pytest run per assignment, two at a time.
+every assignment blank and solved with one pytest run per assignment, two at a time, each a fork of one
+interpreter that has imported torch and pytest already.
 """
 
 import ast
@@ -71,32 +72,64 @@ def outcomes(junit_xml):
     return out
 
 
+# The ladder's pytest runs start as forks of one interpreter that has imported what every run imports (torch,
+# pytest, dm_control, cv2: about half of a fresh run's time here), so each run pays only for importing its own
+# copy's project files, afresh. It reads one run per line (directory, then pytest's arguments, tab-separated),
+# keeps two going at a time (two cores), and exits when its input ends and the last run has.
+RUNNER = """
+import os, sys
+import cv2, pytest, torch
+from dm_control import suite
+running = set()
+for line in sys.stdin:
+    where, *args = line.rstrip("\\n").split("\\t")
+    if len(running) == 2:
+        running.discard(os.wait()[0])
+    pid = os.fork()
+    if pid == 0:                  # the run: in its copy's directory, importing that copy's files
+        os.chdir(where)
+        sys.path.insert(0, where)
+        os._exit(int(pytest.main(args)))
+    running.add(pid)
+while running:
+    running.discard(os.wait()[0])
+"""
+
+
 @pytest.fixture(scope="module")
 def ladder(tmp_path_factory):
     """The kit solved in order: rung k is a student copy with NAMES[k:] blanked (the last rung is this
     repository, all solved). In rung k one pytest run selects the tests of NAMES[k - 1] (just solved:
-    they must pass) and of NAMES[k] (still blank: they must fail). Two runs at a time (two cores).
-    Returns {k: outcomes of rung k}."""
-    from concurrent.futures import ThreadPoolExecutor
+    they must pass) and of NAMES[k] (still blank: they must fail). The runs start (through RUNNER) as soon
+    as their copy is made. Returns {k: outcomes of rung k}."""
+    import subprocess
     root = tmp_path_factory.mktemp("ladder")
-
-    def rung(k):
-        where_ = ROOT if k == len(NAMES) else root / f"rung{k}"
-        if k < len(NAMES):
-            report = make_copy(NAMES[k:], where_)
-            assert f"cd {where_} && python -m pytest -m {NAMES[k]}" in report   # the script says how to check
-        names = NAMES[max(k - 1, 0):k + 1]
-        # only the files that hold those tests: collecting the others (and importing what they import,
-        # bench.py, dm_control) would take a fifth of each run and select nothing. A student runs
-        # `pytest -m NAME` over every file; test_blanked_copy_still_imports_and_collects_every_test
-        # checks that every file still collects in a blanked copy.
-        files = sorted({rel for name in names for rel, _ in checks_of(name)})
-        xml = root / f"rung{k}.xml"
-        python(["-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", " or ".join(names), f"--junitxml={xml}", *files],
-               where_)
-        return outcomes(xml)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(enumerate(pool.map(rung, range(len(NAMES) + 1))))
+    runner = subprocess.Popen([sys.executable, "-c", RUNNER], cwd=ROOT, env=ENV, text=True, stdin=subprocess.PIPE,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    xml = lambda k: root / f"rung{k}.xml"
+    try:
+        for k in (len(NAMES), *range(len(NAMES))):      # the repository's own rung first: it needs no copy
+            where_ = ROOT if k == len(NAMES) else root / f"rung{k}"
+            if k < len(NAMES):
+                report = make_copy(NAMES[k:], where_)
+                assert f"cd {where_} && python -m pytest -m {NAMES[k]}" in report   # the script says how to check
+            names = NAMES[max(k - 1, 0):k + 1]
+            # only the files that hold those tests: collecting the others (and importing what they import,
+            # bench.py) would take a fifth of each run and select nothing. A student runs `pytest -m NAME`
+            # over every file; test_blanked_copy_still_imports_and_collects_every_test checks that every file
+            # still collects in a blanked copy.
+            files = sorted({rel for name in names for rel, _ in checks_of(name)})
+            runner.stdin.write("\t".join([str(where_), "-q", "-p", "no:cacheprovider", "-m", " or ".join(names),
+                                           f"--junitxml={xml(k)}", *files]) + "\n")
+            runner.stdin.flush()
+        runner.stdin.close()
+        errors = runner.stderr.read()
+        assert runner.wait(timeout=600) == 0, errors
+    finally:
+        runner.kill()
+    missing = [k for k in range(len(NAMES) + 1) if not xml(k).is_file()]
+    assert not missing, (missing, errors)       # every run wrote its report, failing tests or not
+    return {k: outcomes(xml(k)) for k in range(len(NAMES) + 1)}
 
 
 def checks_of(name):
