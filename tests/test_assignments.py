@@ -73,13 +73,14 @@ def outcomes(junit_xml):
 
 
 # The ladder's pytest runs start as forks of one interpreter that has imported what every run imports (torch,
-# pytest, dm_control, cv2: about half of a fresh run's time here), so each run pays only for importing its own
-# copy's project files, afresh. It reads one run per line (directory, then pytest's arguments, tab-separated),
+# pytest, dm_control, cv2, and the torch._dynamo that the first optimiser pulls in: about half of a fresh run's
+# time here), so each run pays only for importing its own copy's project files, afresh. It reads one run per line (directory, then pytest's arguments, tab-separated),
 # keeps two going at a time (two cores), and exits when its input ends and the last run has.
 RUNNER = """
 import os, sys
 import cv2, pytest, torch
 from dm_control import suite
+torch.optim.Adam([torch.zeros(1, requires_grad=True)])   # the first optimiser imports torch._dynamo (2 s)
 running = set()
 for line in sys.stdin:
     where, *args = line.rstrip("\\n").split("\\t")
