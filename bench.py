@@ -478,6 +478,8 @@ TARGET_ROWS = [
      "focus_tr64_retnorm_s64_collect_policy_gate:policy"),
     ("FOCUS, the defaults without the gate (--div_cst_gate false; the defaults before it)",
      "focus_tr64_retnorm_s64_collect_policy"),
+    ("FOCUS, the gate opened by the replay's first non-zero reward instead (--div_cst_gate_by reward; where the "
+     "prefill is rewarded, the runs without the gate)", "focus_tr64_retnorm_s64_collect_policy_gate_reward"),
     ("FOCUS, collecting with SMC (Algorithm 1 line 18; the defaults before the policy collected)", "focus_tr64_retnorm_s64"),
     ("FOCUS without the gate, the same checkpoints acting with the policy alone (no planning)",
      "focus_tr64_retnorm_s64_collect_policy:policy"),
@@ -573,14 +575,20 @@ def bench_targets(args):
              "(reacher_easy on 20 evaluation episodes where reacher_eval20/ has them), mean +- population std over "
              "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std; paired, seed by seed, "
              "where both sides are the same runs). Bold: at or "
-             "above the row's target (the published return for the flat rows, 0.95 for FOCUS / flat, 1 for planning).", "",
+             "above the row's target (the published return for the flat rows, 0.95 for FOCUS / flat, 1 for planning)."
+             + (f" Seeds {', '.join(map(str, args.seeds))} only." if args.seeds is not None else "")
+             + " Rows with no run on any of the tasks are left out.", "",
              "| | " + " | ".join(args.tasks) + " |", "|" + " --- |" * (len(args.tasks) + 1),
              "| DreamerV3 published at 50K (the flat target) | "
              + " | ".join(f"about {PUBLISHED_50K[t]}" if t in PUBLISHED_50K else "not quoted" for t in args.tasks) + " |"]
     names = {n for _, n in TARGET_ROWS} | {n for _, top, bottom, _ in TARGET_RATIOS for n in (top, bottom)}
-    finals = {(task, n): final_returns(args.logs, task, n) for task in args.tasks for n in names}
+    finals = {(task, n): {seed: x for seed, x in final_returns(args.logs, task, n).items()
+                          if args.seeds is None or seed in args.seeds}
+              for task in args.tasks for n in names}
     out = {}
     for label, name in TARGET_ROWS:
+        if not any(finals[task, name] for task in args.tasks):
+            continue                                    # not run on any of the tasks: no row
         cells = []
         for task in args.tasks:
             xs = list(finals[task, name].values())
@@ -1350,6 +1358,7 @@ def main(argv=None):
     p = sub.add_parser("targets", help="the results' headline table (returns, FOCUS / flat ratios) from committed run logs")
     p.add_argument("--logs", default="results/run_logs", help="folder with sweep/, alone/ and reacher_eval20/")
     p.add_argument("--tasks", nargs="+", default=list(TARGET_TASKS))
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="only these seeds (default: every seed logged)")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)

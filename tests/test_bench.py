@@ -198,6 +198,15 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     row = next(line for line in lines if line.startswith("| flat, train_ratio 64, 128 starts |"))
     # bold where the flat variant reaches DreamerV3's published 50K return (369 walker_stand, 548 reacher_easy)
     assert row == "| flat, train_ratio 64, 128 starts | **400.0 +- 81.6 (3)** | not run | 70.0 (1) |"
+    # a row with no run on any task is left out
+    assert not any(line.startswith("| FOCUS, train_ratio 32, 128 starts, --div_std unit |") for line in lines)
+    # --seeds: only those seeds' runs (seed 2 of focus_tr64 is unfinished and stays out)
+    bench.main(["targets", "--logs", str(logs), "--tasks", "walker_stand", "--seeds", "0", "2"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_stand/flat_tr64"] == {"mean": 400.0, "seeds": 2}
+    assert summary["walker_stand/focus_tr64"] == {"mean": 200.0, "seeds": 1}
+    assert "Seeds 0, 2 only." in lines[0]
 
 
 def test_targets_reads_the_same_checkpoints_acting_with_the_policy(tmp_path):
