@@ -173,10 +173,12 @@ class Config:
     # scored 0 at 50K (the flat variant 355.3; results/sweep.md). So the tiny preset weighs L_div and L_cst by
     # min(1, P95 - P5) of the returns (ReturnNorm's EMAs): 0 while no return differs from another, 1 (Eq. 5's
     # weight) once they spread by at least 1. At the tiny defaults (50K frames, SMC at evaluation), with / without
-    # it on the same seeds: finger_spin seed 0 352.0 / 0.0, seed 1 261.3 / 259.7 (flat 355.3 on seed 0). Where
-    # rewards come early it is fully open within the first few hundred updates (walker_stand: from update 312 of
-    # 5,937), yet walker_stand is lower with it: 536.2 / 623.1 (8 seeds; lower on 6, by -86.9 +- 44.4 paired, about
-    # two standard errors; if real, it comes from those first updates; FOCUS / flat 1.00 with it); cartpole_balance
+    # it on the same seeds: finger_spin seed 0 352.0 / 0.0, seed 1 261.3 / 259.7 (its prefill is rewarded), and
+    # seeds 5, 6, 11, whose prefill holds no reward either, 285.0 / 196.0, 365.0 / 0.0, 306.7 / 0.0 (flat 355.3 and
+    # 250.3 on seeds 0 and 5). Where rewards come early it is fully open within the first few hundred updates
+    # (walker_stand: from update 312 of 5,937), yet walker_stand is lower with it: 536.2 / 623.1 (8 seeds; lower on 6,
+    # by -86.9 +- 44.4 paired, p = 0.09 by a paired t-test; if real, it comes from those first updates; FOCUS / flat
+    # 1.00 with it); cartpole_balance
     # 625.9 / 596.7 (3), reacher_easy 589.2 / 626.9 (5, 20 episodes), cheetah_run seed 0 213.6 / 151.0
     # (results/README.md, results/sweep.md).
     # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
@@ -184,8 +186,14 @@ class Config:
     div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0 or nearly)"})
     # NOTE (not in the paper): what opens the gate. "spread" (above) reads the imagined returns, and so ramps over the
     # first few hundred updates even where every replayed step is rewarded (walker_stand: 0.12-0.17 at update 62).
-    # "reward" is 0 while no replayed step has a non-zero reward and 1 from the first one on: on a task whose reward is
-    # dense it is open from the first update, where the run is the run without the gate bit for bit.
+    # "reward" is 0 while no replayed step has a non-zero reward and 1 from the first one on: where the prefill is
+    # rewarded (every seed run of walker_stand, cartpole_balance, reacher_easy, cheetah_run) it is open from the first
+    # update, and the run is the run without the gate bit for bit (run_logs/gate_reward_dense_check/). It fails where
+    # the gate is needed: on finger_spin's seeds whose prefill holds no reward, the first rewarded episode opens it
+    # while the imagined returns are still 0.001-0.005, L_div acts alone, and |tanh mean| goes from 0.2-0.4 to 0.92-0.95
+    # within 1,000 frames, as with no gate; seeds 0 / 5 / 6 scored 339.0 / 213.0 / 0.0 with it. The spread gate waits
+    # until the model predicts the rewards: 352.0 / 285.0 / 365.0 (and seed 11 306.7), without a gate 0.0 / 196.0 / 0.0
+    # (0.0) (results/sweep.md). So "spread" stays the default.
     div_cst_gate_by: str = field(default="spread", metadata={"help": "what opens --div_cst_gate: spread = min(1, P95 - P5) of the returns | reward = 1 once a replayed step has a non-zero reward, 0 before"})
     repval_scale: float = field(default=0.0, metadata={"help": "weight of a second critic loss on the replayed states against lambda-returns of the replayed rewards (DreamerV3's later replay value loss, 0.3 there); 0 = Eq. 5, imagination only"})
     actor_baseline: bool = field(default=False, metadata={"help": "subtract v(s_t) / S from the normalised return in the actor loss (DreamerV3)"})
