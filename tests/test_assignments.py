@@ -74,8 +74,9 @@ def outcomes(junit_xml):
 
 # The ladder's pytest runs start as forks of one interpreter that has imported what every run imports (torch,
 # pytest, dm_control, cv2, and the torch._dynamo that the first optimiser pulls in: about half of a fresh run's
-# time here), so each run pays only for importing its own copy's project files, afresh. It reads one run per line (directory, then pytest's arguments, tab-separated),
-# keeps two going at a time (two cores), and exits when its input ends and the last run has.
+# time here), so each run pays only for importing its own copy's project files, afresh. It reads one run per line
+# (directory, then pytest's arguments, tab-separated), keeps two going at a time (two cores), and exits when its
+# input ends and the last run has.
 RUNNER = """
 import os, sys
 import cv2, pytest, torch
@@ -105,8 +106,9 @@ def ladder(tmp_path_factory):
     as their copy is made. Returns {k: outcomes of rung k}."""
     import subprocess
     root = tmp_path_factory.mktemp("ladder")
+    err = open(root / "runner.err", "w+")          # a file, not a pipe: a full pipe would block the runs
     runner = subprocess.Popen([sys.executable, "-c", RUNNER], cwd=ROOT, env=ENV, text=True, stdin=subprocess.PIPE,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                              stdout=subprocess.DEVNULL, stderr=err)
     xml = lambda k: root / f"rung{k}.xml"
     try:
         for k in (len(NAMES), *range(len(NAMES))):      # the repository's own rung first: it needs no copy
@@ -124,10 +126,12 @@ def ladder(tmp_path_factory):
                                            f"--junitxml={xml(k)}", *files]) + "\n")
             runner.stdin.flush()
         runner.stdin.close()
-        errors = runner.stderr.read()
-        assert runner.wait(timeout=600) == 0, errors
+        code = runner.wait(timeout=600)
     finally:
         runner.kill()
+    err.seek(0)
+    errors = err.read()
+    assert code == 0, errors
     missing = [k for k in range(len(NAMES) + 1) if not xml(k).is_file()]
     assert not missing, (missing, errors)       # every run wrote its report, failing tests or not
     return {k: outcomes(xml(k)) for k in range(len(NAMES) + 1)}
