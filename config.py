@@ -178,9 +178,8 @@ class Config:
     # 250.3 on seeds 0 and 5). Where rewards come early it is fully open within the first few hundred updates
     # (walker_stand: from update 312 of 5,937), yet walker_stand is lower with it: 536.2 / 623.1 (8 seeds; lower on 6,
     # by -86.9 +- 44.4 paired, p = 0.09 by a paired t-test; if real, it comes from those first updates; FOCUS / flat
-    # 1.00 with it); cartpole_balance
-    # 625.9 / 596.7 (3), reacher_easy 589.2 / 626.9 (5, 20 episodes), cheetah_run seed 0 213.6 / 151.0
-    # (results/README.md, results/sweep.md).
+    # 1.00 with it); cartpole_balance 625.9 / 596.7 (3), reacher_easy 589.2 / 626.9 (5, 20 episodes), cheetah_run
+    # seed 0 213.6 / 151.0 (results/README.md, results/sweep.md).
     # (Collecting with SMC, the footing before, it was lower on walker_stand's 3 of 3 seeds, 451.5 against 575.9,
     # and higher on finger_spin's, 340.3 against 229.3: results/sweep.md.) False (the paper preset) is Eq. 5 as printed.
     div_cst_gate: bool = field(default=True, metadata={"help": "weigh L_div, L_cst by min(1, P95 - P5) of the returns: off until the returns spread (before the first reward they are all 0 or nearly)"})

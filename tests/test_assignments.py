@@ -131,6 +131,7 @@ def ladder(tmp_path_factory):
         runner.kill()
     err.seek(0)
     errors = err.read()
+    err.close()
     assert code == 0, errors
     missing = [k for k in range(len(NAMES) + 1) if not xml(k).is_file()]
     assert not missing, (missing, errors)       # every run wrote its report, failing tests or not

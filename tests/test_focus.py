@@ -1745,33 +1745,41 @@ def test_repval_trains_the_critic_on_the_replay_and_leaves_the_actor_step_alone(
     assert math.isfinite(m1["repval_loss"]) and m1["critic_loss"] > m0["critic_loss"]
 
 
+def one_gated_update(spread=None, rewarded=None, train_wm=False, **flags):
+    """One Focus.update of a fresh agent under small_cfg(**flags) -> (metrics, its parameters after the step).
+    spread: set ReturnNorm's EMAs to returns that have spread by that much, as a run would have them.
+    rewarded: passed on (what --div_cst_gate_by reward reads). train_wm: imagine in a world model trained for one
+    step (returns not all 0) rather than an untrained one (zero-initialised heads: every return 0)."""
+    cfg = small_cfg(**flags)
+    torch.manual_seed(0)
+    wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
+    agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
+    if spread is not None:
+        agent.retnorm.lo.fill_(-spread / 2)
+        agent.retnorm.hi.fill_(spread / 2)
+    batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
+    if train_wm:
+        post, _ = wm.update(batch)
+    else:
+        with torch.no_grad():
+            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
+    m = agent.update(wm, post, torch.Generator().manual_seed(0), rewarded=rewarded)
+    return m, [p.detach().clone() for p in agent.parameters()]
+
+
 def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_do():
     """--div_cst_gate weighs L_div, L_cst by min(1, P95 - P5) of the returns (ReturnNorm's EMAs): with every
     return 0 (an untrained world model's zero-initialised heads; 0 to about 1e-7, so the gate is about 1e-9)
     one update equals the update with div_scale = cst_scale = 0 to float rounding, where without the gate L_div
     moves the policy; with a spread of 1 or more it equals the update without the gate, bit for bit."""
-    def one_update(spread=None, **flags):
-        cfg = small_cfg(**flags)
-        torch.manual_seed(0)
-        wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
-        agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
-        if spread is not None:   # returns that have spread: the EMAs as a run would have them
-            agent.retnorm.lo.fill_(-spread / 2)
-            agent.retnorm.hi.fill_(spread / 2)
-        batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
-        with torch.no_grad():
-            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
-        m = agent.update(wm, post, torch.Generator().manual_seed(0))
-        return m, [p.detach().clone() for p in agent.parameters()]
-
-    gated, p_gated = one_update(div_cst_gate=True)
-    off, p_off = one_update(div_scale=0.0, cst_scale=0.0)
-    plain, p_plain = one_update(div_cst_gate=False)
+    gated, p_gated = one_gated_update(div_cst_gate=True)
+    off, p_off = one_gated_update(div_scale=0.0, cst_scale=0.0)
+    plain, p_plain = one_gated_update(div_cst_gate=False)
     assert abs(gated["imag_return"]) < 1e-4 and gated["L_div"] != 0.0   # returns 0, L_div itself is not
     gap = lambda ps, qs: max((a - b).abs().max().item() for a, b in zip(ps, qs))
     assert gap(p_gated, p_off) < 1e-7 < 1e-5 < gap(p_gated, p_plain)   # without the gate L_div moves the policy
-    spread_gated, p_sg = one_update(spread=2.0, div_cst_gate=True)
-    spread_plain, p_sp = one_update(spread=2.0, div_cst_gate=False)
+    spread_gated, p_sg = one_gated_update(spread=2.0, div_cst_gate=True)
+    spread_plain, p_sp = one_gated_update(spread=2.0, div_cst_gate=False)
     assert all(torch.equal(a, b) for a, b in zip(p_sg, p_sp)) and spread_gated["actor_loss"] == spread_plain["actor_loss"]
     # the metric says what the gate gave: about 0 with every return 0, 1 once they spread (absent without the gate)
     assert gated["div_cst_gate"] < 1e-6 and spread_gated["div_cst_gate"] == 1.0 and "div_cst_gate" not in plain
@@ -1781,15 +1789,8 @@ def test_div_cst_gate_by_reward_is_shut_until_the_replay_is_rewarded_and_then_le
     """--div_cst_gate_by reward: the gate is 0 while the replay holds no non-zero reward (the update equals the one
     with div_scale = cst_scale = 0, bit for bit) and 1 from the first one on (the update equals the one without the
     gate, bit for bit: a dense-reward task trains as without the gate). It needs to be told which: no default."""
-    def one_update(rewarded=None, **flags):
-        cfg = small_cfg(**flags)
-        torch.manual_seed(0)
-        wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
-        agent = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, cfg)
-        batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
-        post, _ = wm.update(batch)          # a trained step, so that the returns are not all 0
-        m = agent.update(wm, post, torch.Generator().manual_seed(0), rewarded=rewarded)
-        return m, [p.detach().clone() for p in agent.parameters()]
+    def one_update(rewarded=None, **flags):   # in a world model trained one step, so that the returns are not all 0
+        return one_gated_update(rewarded=rewarded, train_wm=True, **flags)
 
     same = lambda ps, qs: all(torch.equal(a, b) for a, b in zip(ps, qs))
     shut, p_shut = one_update(False, div_cst_gate=True, div_cst_gate_by="reward")
