@@ -106,9 +106,9 @@ def ladder(tmp_path_factory):
     as their copy is made. Returns {k: outcomes of rung k}."""
     import subprocess
     root = tmp_path_factory.mktemp("ladder")
-    err = open(root / "runner.err", "w+")          # a file, not a pipe: a full pipe would block the runs
-    runner = subprocess.Popen([sys.executable, "-c", RUNNER], cwd=ROOT, env=ENV, text=True, stdin=subprocess.PIPE,
-                              stdout=subprocess.DEVNULL, stderr=err)
+    with open(root / "runner.err", "w") as err:    # a file, not a pipe: a full pipe would block the runs
+        runner = subprocess.Popen([sys.executable, "-c", RUNNER], cwd=ROOT, env=ENV, text=True,
+                                  stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err)   # (its own copy)
     xml = lambda k: root / f"rung{k}.xml"
     try:
         for k in (len(NAMES), *range(len(NAMES))):      # the repository's own rung first: it needs no copy
@@ -129,9 +129,7 @@ def ladder(tmp_path_factory):
         code = runner.wait(timeout=600)
     finally:
         runner.kill()
-    err.seek(0)
-    errors = err.read()
-    err.close()
+    errors = (root / "runner.err").read_text()
     assert code == 0, errors
     missing = [k for k in range(len(NAMES) + 1) if not xml(k).is_file()]
     assert not missing, (missing, errors)       # every run wrote its report, failing tests or not
