@@ -1,0 +1,155 @@
+"""Golden numbers: the tiny defaults must compute exactly what they computed when these were recorded.
+
+A change that must not move the numbers (a refactor, a knob removed, a rename) proves it here instead of
+with 50K-frame re-runs. Recorded by
+
+    python tests/test_golden.py          # writes tests/golden.json
+
+on the commit named in golden.json. Three things are checked, each to the bit:
+  - two seeded updates (world model, then actor-critic: train.update) of FOCUS at the tiny defaults, and
+    two of its flat variant (--preference off): every logged loss and gradient norm, and a checksum of
+    every parameter and optimiser moment afterwards;
+  - the metrics.jsonl rows of a short seeded run of train.py at the tiny defaults (prefill, updates, SMC
+    evaluations), every key but the timings.
+
+Bits are only defined for one set of CPU kernels: on a machine whose torch picks other SIMD kernels
+(torch.backends.cpu.get_cpu_capability()) the comparison falls back to a relative tolerance of 1e-5.
+Re-record only on purpose, when a change is meant to move the numbers, and say so in the commit.
+"""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(REPO))
+GOLDEN = HERE / "golden.json"
+
+import config  # noqa: E402
+import train  # noqa: E402
+from replay import Replay  # noqa: E402
+
+# metrics.jsonl keys that measure time, not computation
+TIMINGS = {"wall_s", "fps", "fps_run", "updates_per_s", "ms_wm_update", "ms_ac_update"}
+# the short run: the tiny preset's networks and losses, small budgets and short episodes
+RUN = ["--task", "cartpole_balance", "--steps", "1200", "--prefill", "600", "--episode_frames", "200",
+       "--eval_every", "600", "--log_every", "300", "--seed", "3"]
+
+
+class FakeEnv:
+    """Sizes of walker (24 observations, 6 actions), for building the models without a simulator."""
+    obs_shape, action_dim = (24,), 6
+    control_units = [[i] for i in range(6)]
+    unit_names = [f"unit{i}" for i in range(6)]
+
+
+def synthetic_replay(seed):
+    """Three 100-step episodes of seeded random observations, actions and rewards."""
+    g = torch.Generator().manual_seed(seed)
+    replay = Replay(10_000)
+    for _ in range(3):
+        n = 101
+        replay.add_episode({
+            "obs": torch.randn(n, 24, generator=g),
+            "action": torch.rand(n, 6, generator=g) * 2 - 1,
+            "reward": torch.rand(n, generator=g),
+            "is_first": torch.arange(n) == 0,
+            "cont": torch.ones(n)})
+    return replay
+
+
+def checksum(module_or_opt):
+    """(sum, sum of squares) of every tensor of a module's parameters or an optimiser's state."""
+    if isinstance(module_or_opt, torch.optim.Optimizer):
+        tensors = [v for s in module_or_opt.state.values() for v in s.values() if torch.is_tensor(v) and v.dim() > 0]
+    else:
+        tensors = list(module_or_opt.parameters())
+    total = sum(t.detach().double().sum() for t in tensors)
+    squares = sum((t.detach().double() ** 2).sum() for t in tensors)
+    return [float(total), float(squares)]
+
+
+def two_updates(argv):
+    """Two train.update calls at the config that `argv` parses to: metrics of each, checksums after."""
+    torch.manual_seed(0)
+    cfg, _ = config.parse_args(argv)
+    wm, agent, _ = train.build(cfg, FakeEnv())
+    replay = synthetic_replay(1)
+    generators = {"cpu": torch.Generator().manual_seed(2), "model": torch.Generator().manual_seed(3)}
+    out = {"updates": []}
+    for _ in range(2):
+        m = train.update(cfg, wm, agent, replay, generators, torch.device("cpu"))
+        out["updates"].append({k: v for k, v in m.items() if k not in TIMINGS})
+    out["checksums"] = {"wm": checksum(wm), "agent": checksum(agent), "wm_opt": checksum(wm.opt),
+                        "actor_opt": checksum(agent.actor_opt), "critic_opt": checksum(agent.critic_opt)}
+    return out
+
+
+def short_run(logdir):
+    """The metrics.jsonl rows of `python train.py RUN`, in a fresh process on one thread, timings left out."""
+    code = ("import sys, torch; torch.set_num_threads(1); sys.argv = ['train.py'] + sys.argv[1:]; "
+            "import train; train.stop_like_ctrl_c(); train.main()")
+    subprocess.run([sys.executable, "-c", code, *RUN, "--logdir", str(logdir)], cwd=REPO, check=True,
+                   capture_output=True)
+    rows = [json.loads(line) for line in (Path(logdir) / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIMINGS} for r in rows]
+
+
+def record(tmp):
+    torch.set_num_threads(1)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                            text=True).stdout.strip()
+    return {"commit": commit, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__,
+            "focus_updates": two_updates([]), "flat_updates": two_updates(["--preference", "off"]),
+            "run": short_run(Path(tmp) / "run")}
+
+
+def assert_same(got, want, exact, where="golden"):
+    """Every number the same (bit for bit when exact), every key and list length the same."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and sorted(got) == sorted(want), \
+            f"{where}: keys differ: extra {sorted(set(got) - set(want))}, missing {sorted(set(want) - set(got))}"
+        for k in want:
+            assert_same(got[k], want[k], exact, f"{where}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), f"{where}: length {len(got)} != {len(want)}"
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same(g, w, exact, f"{where}[{i}]")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        ok = got == want if exact else math.isclose(got, want, rel_tol=1e-5, abs_tol=1e-7)
+        assert ok, f"{where}: {got!r} != {want!r} (recorded)"
+    else:
+        assert got == want, f"{where}: {got!r} != {want!r} (recorded)"
+
+
+def golden():
+    return json.loads(GOLDEN.read_text())
+
+
+def exact():
+    return torch.backends.cpu.get_cpu_capability() == golden()["cpu_capability"]
+
+
+def test_two_focus_updates_at_the_tiny_defaults_are_unchanged():
+    assert_same(two_updates([]), golden()["focus_updates"], exact(), "focus_updates")
+
+
+def test_two_flat_updates_at_the_tiny_defaults_are_unchanged():
+    assert_same(two_updates(["--preference", "off"]), golden()["flat_updates"], exact(), "flat_updates")
+
+
+def test_a_short_run_at_the_tiny_defaults_logs_the_same_rows(tmp_path):
+    assert_same(short_run(tmp_path / "run"), golden()["run"], exact(), "run")
+
+
+if __name__ == "__main__":
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        data = record(tmp)
+    GOLDEN.write_text(json.dumps(data, indent=1) + "\n")
+    print(f"wrote {GOLDEN}: commit {data['commit']}, {len(data['run'])} run rows, cpu {data['cpu_capability']}")
