@@ -74,14 +74,14 @@ def consistency_loss(mean, std, u):  # Eq. 4
 
 
 def per_pair_and_dim(loss, n_c, action_dim):
-    """An Eq. 3 or Eq. 4 sum -> its mean per (n, k) prompt pair and action dimension.
+    """An Eq. 3 or Eq. 4 sum -> its mean per (n, k) prompt pair and action dimension: loss / (N_c^2 D).
 
     NOTE (not in the paper): Eq. 3-4 sum over N_c^2 prompt pairs and all D action dimensions, so at
     weight 1 they grow with N_c^2 * D (336 terms on humanoid) while the normalised return -V^lambda / S
-    stays of order 1. Measured on walker_stand with the literal sums: L_div was -17.6 against a
-    return term of about 1, and it drove the policy's entropy from 4.7 to 0.25 (a smaller std makes
-    every KL larger). Divided by N_c^2 * D, each term is a mean of per-dimension KLs, whatever the
-    task's action size. `--div_cst_norm sum` keeps the literal sums (the ablation).
+    stays of order 1: with the literal sums L_div swamped the return on walker_stand and drove the
+    policy's entropy down (a smaller std makes every KL larger; results/sweep.md). As a mean, each term
+    is a per-dimension KL whatever the task's action size. `--div_cst_norm sum` is Eq. 3-4 as printed
+    (the paper preset).
     """
     return loss / (n_c * n_c * action_dim)
 
@@ -103,31 +103,6 @@ def lambda_return(reward, value, cont, gamma, lam):
     # END ASSIGNMENT lambda_return
 
 
-def replay_lambda_return(reward, value, cont, is_first, gamma, lam):
-    """The lambda-return of a replayed [B, T] window, on the rewards that really came (row t holds what
-    arrived with o_t: reward[t] = r_t, cont[t] = c_t, is_first[t]; value [B, T] = v(s_t) at the posterior
-    states):
-
-        R_t = r_{t+1} + gamma * c_{t+1} * ((1 - lam) * v_{t+1} + lam * R_{t+1})     if s_{t+1} follows s_t
-        R_t = v_t                                                                     at the window's last row
-                                                                                      and where row t+1 starts
-                                                                                      a new episode
-
-    Returns (R [B, T], weight [B, T]): weight 1 where R_t has a real next step, 0 where it is only v_t
-    (a window may cross into the next episode: the step into its first row is no transition).
-    NOTE (not in the paper) at --repval_scale, where it is used.
-    """
-    B, T = reward.shape
-    R, out, weights = value[:, T - 1], [value[:, T - 1]], [torch.zeros_like(value[:, 0])]
-    for t in reversed(range(T - 1)):
-        nxt = reward[:, t + 1] + gamma * cont[:, t + 1] * ((1 - lam) * value[:, t + 1] + lam * R)
-        cut = is_first[:, t + 1]
-        R = torch.where(cut, value[:, t], nxt)
-        out.append(R)
-        weights.append((~cut).to(value.dtype))
-    return torch.stack(out[::-1], 1), torch.stack(weights[::-1], 1)   # [B, T] each
-
-
 def imagination_weights(cont, gamma):
     """w_t = prod_{j<t} gamma * c_j: how much imagined step t counts in the actor and critic losses.
 
@@ -139,11 +114,11 @@ def imagination_weights(cont, gamma):
     return torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
 
 
-def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_scale=1.0, baseline=None,
+def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_scale=1.0,
                div_cst_retnorm=False):  # Eq. 5
     """Eq. 5, the actor:  L_div + L_cst - V^lambda - eta * H(a | s, sg(u)), as we weigh and normalise it:
 
-        L = mean_{t, n} w_t * ( -(V^lambda_t - b_t) / S  -  eta * H_t )  +  (div_scale * L_div  +  cst_scale * L_cst) / S'
+        L = mean_{t, n} w_t * ( -V^lambda_t / S  -  eta * H_t )  +  (div_scale * L_div  +  cst_scale * L_cst) / S'
 
     with S' = S if div_cst_retnorm else 1.
 
@@ -153,26 +128,22 @@ def actor_loss(ret, scale, entropy, weight, div, cst, eta, div_scale=1.0, cst_sc
     entropy [H, N]   H_t = H[pi_phi2(a | sg(s_t), sg(u_t))] (Focus.entropy)
     weight [H, N]    w_t = prod_{j<t} gamma c_j (imagination_weights), constants
     div, cst []      L_div (Eq. 3) and L_cst (Eq. 4) of the first imagined step
-    baseline [H, N]  b_t = v(s_t) with --actor_baseline, used as given (not detached here: the caller's
-                     v(s_t) keeps its graph); None means b_t = 0 (the default)
+    div_scale, cst_scale   their weights (floats or 0-dim tensors)
     -> a scalar.
 
     NOTE (not in the paper): the return is divided by S (DreamerV3's return normalisation), so that
     eta and the L_div / L_cst weights mean the same on every task whatever its reward scale; Eq. 5
     uses V^lambda as it is. Eq. 5 sums over t; we average over t and N (DreamerV3), so the
-    first-step L_div / L_cst enter once, each with its weight. The baseline is DreamerV3's and
-    dreamerv3-torch's: the critic's value of the state itself, normalised the same way.
+    first-step L_div / L_cst enter once, each with its weight.
 
     NOTE (not in the paper): with div_cst_retnorm, L_div and L_cst are divided by S as well. Eq. 5 adds
     them to the raw V^lambda at weight 1; dividing V^lambda alone by S (S grows from 1 to 10-65 over a
-    50K run) raises their weight against the return S-fold. Dividing the whole bracket by S keeps
-    Eq. 5's 1 : 1 ratio between L_div, L_cst and V^lambda, whatever the task's reward scale. On in the
-    tiny preset, off in the paper preset (config.py, at the flag, has the measurements).
+    50K run) would raise their weight against the return S-fold. Dividing the whole bracket by S keeps
+    Eq. 5's 1 : 1 ratio between L_div, L_cst and V^lambda, whatever the task's reward scale (the tiny
+    preset; measured in results/sweep.md).
     """
     # BEGIN ASSIGNMENT actor_loss
     adv = ret / scale
-    if baseline is not None:
-        adv = adv - baseline / scale
     focus_terms = div_scale * div + cst_scale * cst
     if div_cst_retnorm:
         focus_terms = focus_terms / scale
@@ -313,7 +284,7 @@ class PreferencePolicy(nn.Module):
         self.register_buffer("unit_to_dim", unit_to_dim)               # [U, D]
         prior = torch.zeros(U) if prior_logits is None else torch.as_tensor(prior_logits, dtype=torch.float32)
         self.register_buffer("prior_logits", prior)                    # [U]
-        self.prompt = cfg.prompt
+        self.sampler = cfg.prompt_sampler                              # bernoulli | gumbel_topk
         self.k = math.ceil(cfg.topk_frac * U)
 
     def logits(self, feat):
@@ -331,7 +302,7 @@ class PreferencePolicy(nn.Module):
         feat [N, F] -> Prompt(u [N, D], u_units [N, U], probs [N, U]). With n, n prompts per state:
         [n, N, ...]; the n prompts share one distribution pi_phi1(s), so the network runs once on the N
         states, not n times; logits and probs are expanded to [n, N, U] before sampling. With
-        cfg.prompt == "gumbel_topk", u_units = gumbel_topk(logits, self.k) (the Appendix C.7 ablation)
+        cfg.prompt_sampler == "gumbel_topk", u_units = gumbel_topk(logits, self.k) (the Appendix C.7 ablation)
         instead of the Bernoullis; probs stays sigmoid(logits) in both cases.
         Use straight_through_bernoulli and gumbel_topk for the samples: the tests replace them.
         """
@@ -340,7 +311,7 @@ class PreferencePolicy(nn.Module):
         if n is not None:
             logits = logits.expand(n, *logits.shape)                  # [n, N, U]
         probs = torch.sigmoid(logits)
-        if self.prompt == "gumbel_topk":
+        if self.sampler == "gumbel_topk":
             u_units = gumbel_topk(logits, self.k, generator)
         else:
             u_units = straight_through_bernoulli(probs, generator)
@@ -355,11 +326,6 @@ class InteractionPolicy(nn.Module):
         super().__init__()
         self.use_prompt = use_prompt
         self.net = mlp(feat_dim + (action_dim if use_prompt else 0), cfg.hidden, cfg.mlp_layers, 2 * action_dim)
-        if use_prompt and cfg.prompt_input_init == "zero":
-            # the first layer reads concat(s, u): its last action_dim columns are the weights on u (a NOTE
-            # at the flag in config.py). They still get gradients (u is not zero), so they can grow.
-            with torch.no_grad():
-                self.net[0].weight[:, feat_dim:] = 0.0
 
     def forward(self, feat, u=None):  # Eq. 2, second half
         """pi_phi2(a | s, u): a diagonal Normal over the D action dimensions, conditioned on the prompt.
@@ -386,19 +352,15 @@ class InteractionPolicy(nn.Module):
         # END ASSIGNMENT preference_policy
 
 
-def sample_action(mean, std, generator=None, clip_grad="straight_through"):
+def sample_action(mean, std, generator=None):
     """Reparameterised Normal sample (rsample), clipped to [-1, 1] as the environment does.
 
         a = clip(mean + std * eps, -1, 1),   eps ~ N(0, 1)
 
-    clip_grad says how the clip is differentiated (NOTE (not in the paper), at --action_clip_grad in
-    config.py): "straight_through" passes the gradient as if the sample were not clipped; "clip" is the
-    clipped action's own gradient, d a / d (mean, std) = 0 for a sample beyond the edge, where moving
-    the mean or the std does not move the action that is executed.
+    NOTE (not in the paper): the clip passes the gradient straight through, as if the sample were not
+    clipped; the value is the clipped action that the world model and the environment see.
     """
     a = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)
-    if clip_grad == "clip":
-        return a.clamp(-1.0, 1.0)
     return a + (a.clamp(-1.0, 1.0) - a).detach()
 
 
@@ -417,6 +379,9 @@ def normal_entropy(std):
 # ----------------------------------------------------------------------------------------------
 
 class Focus(nn.Module):
+    """The hierarchical actor (pi_phi1 `preference`, pi_phi2 `interaction`) and the critic v_psi, with
+    their optimisers: imagination (Algorithm 1 lines 8-15) and the update (line 16, Eq. 5)."""
+
     def __init__(self, feat_dim, action_dim, control_units, cfg, prior_logits=None):
         super().__init__()
         self.cfg = cfg
@@ -424,26 +389,28 @@ class Focus(nn.Module):
         self.use_prompt = cfg.preference == "on"
         # NOTE (not in the paper): with the preference policy off this is DreamerV3's actor: no prompt, N_c = 1.
         self.n_c = cfg.n_c if self.use_prompt else 1
-        self.preference = PreferencePolicy(feat_dim, control_units, action_dim, cfg, prior_logits)
-        self.actor = InteractionPolicy(feat_dim, action_dim, cfg, self.use_prompt)
-        self.critic = TwoHotHead(feat_dim, cfg.hidden, cfg.mlp_layers)
+        self.preference = PreferencePolicy(feat_dim, control_units, action_dim, cfg, prior_logits)   # pi_phi1
+        self.interaction = InteractionPolicy(feat_dim, action_dim, cfg, self.use_prompt)             # pi_phi2
+        self.critic = TwoHotHead(feat_dim, cfg.hidden, cfg.mlp_layers)                               # v_psi
         self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.retnorm = ReturnNorm(cfg.retnorm_decay)
-        actor_params = list(self.actor.parameters()) + (list(self.preference.parameters()) if self.use_prompt else [])
+        # NOTE (not in the paper): Eq. 5 is one actor loss over (phi1, phi2); we minimise it with one Adam over
+        # both policies' parameters (--actor_lr), and the critic's loss with another (--critic_lr).
         # fused=True: one kernel for all parameters instead of a few per tensor (the same Adam)
+        actor_params = list(self.interaction.parameters()) + (list(self.preference.parameters()) if self.use_prompt else [])
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, eps=cfg.ac_eps, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps, fused=True)
 
     # -- the pieces the planner uses too ---------------------------------------------------------
-    def prompt(self, feat, generator=None, n=None):
-        """u ~ pi_phi1(s), Eq. 2 (None when the preference policy is off); n prompts per state if n is given."""
+    def sample_prompts(self, feat, generator=None, n=None):
+        """u ~ pi_phi1(s), Eq. 2 (a Prompt of Nones when the preference policy is off); n prompts per state if n is given."""
         if not self.use_prompt:
             return Prompt(None, None, None)
         return self.preference.sample(feat, generator, n)
 
     def policy(self, feat, u):
         """(mean, std) of pi_phi2(a | s, u), Eq. 2."""
-        return self.actor(feat, u)
+        return self.interaction(feat, u)
 
     def value(self, feat):
         return self.critic.mean(feat)
@@ -452,137 +419,80 @@ class Focus(nn.Module):
     def imagine(self, wm, start, generator=None):  # Algorithm 1, lines 8-15
         """Roll out H steps from start states [N, ...] with N_c candidates per step.
 
-        For t = 0 .. H-1, from the current states s_t [N] (policies see sg(s_t)):
-            line 10   N_c prompts per state          u^n ~ pi_phi1(sg(s_t))         self.prompt(.., n=N_c)
+        For t = 0 .. H-1, from the current states s_t [N] (the policies see sg(s_t)):
+            line 10   N_c prompts per state          u^n ~ pi_phi1(sg(s_t))          self.sample_prompts(.., n=N_c)
             line 11   one action per prompt          a^n ~ pi_phi2(sg(s_t), u^n)     self.policy, sample_action
+            line 13   at t = 0 only: L_div (Eq. 3), L_cst (Eq. 4) of the N_c (mean, std, u); with
+                      cfg.div_std == "detach" (tiny) L_div sees the std as a constant (a NOTE below)
             line 12   one next state per action      s^n ~ p(s' | s_t, a^n)          wm.rssm.imagine_step
             line 14   keep the best candidate        n* = argmax_n v(s^n)             self.value, select_best, take
-                      s_{t+1} = s^{n*}; record v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}) and sg(u^{n*})
-                      ("keep", Algorithm 1 as printed; the tiny preset's default "resample", a NOTE
-                      below: s_{t+1} comes from a fresh action of pi_phi2(sg(s_t), u^{n*}) instead)
-            line 13   at t = 0 only: L_div (Eq. 3) and L_cst (Eq. 4) of the N_c (mean, std, u),
-                      divided by N_c^2 D (per_pair_and_dim) unless cfg.div_cst_norm == "sum"; which
-                      of them reach pi_phi1 through u: cfg.div_cst_prompt_grad (both, as Section 3.3),
-                      and whether through the indicators too: cfg.div_cst_indicator (st) or as the
-                      policy's input only (constant)
+                      "keep" (Algorithm 1): s_{t+1} = s^{n*};  "resample" (tiny, cfg.candidate_action, a
+                      NOTE below): s_{t+1} from a fresh action of pi_phi2(sg(s_t), u^{n*})
+        then v, r^, c^ of the kept states s_0 .. s_H, and the kept prompts sg(u^{n*}).
         Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
-        next states (imagine_step with shared_noise=cfg.shared_noise). Line 14's choice passes no
-        gradient, so the N_c next states may be drawn under torch.no_grad and the kept candidate's step
-        taken again with gradient on its drawn z (imagine_step(.., sample=z)): the same numbers as taking
-        it from the N_c with gradient, at a quarter of the backward work. Either form is correct.
-        Use the helpers named above for the samples: the tests replace them with deterministic stand-ins. With the preference
-        policy off, N_c = 1 (the candidate axis is kept, of size 1) and u is None.
+        next states (and with "resample" the fresh action, then its next state). Line 14's choice passes
+        no gradient, so the N_c next states are drawn under torch.no_grad; with "keep" the kept candidate's
+        step is taken again with gradient on its drawn z (imagine_step(.., sample=z)): the same numbers
+        and gradients as a step with gradient on all N_c, with a backward pass over N rows, not N_c * N.
+        Use the helpers named above for the samples: the tests replace them. With the preference policy
+        off, N_c = 1 (the candidate axis is kept, of size 1), u is None and L_div = L_cst = 0.
 
-        Returns a dict: feat [H+1, N, F] (s_0 = the start states), value [H+1, N], reward / cont
-        [H, N], u [H, N, D] (detached; None without prompts), div / cst [] (0 without prompts),
-        first (mean / std / u / u_units / probs of step 0, [N_c, N, ...]) and action_std [] (the
-        policy's std averaged over all steps, candidates, starts and dimensions; detached).
+        Returns a dict: feat [H+1, N, F] (s_0 = the start states), value [H+1, N], reward / cont [H, N],
+        u [H, N, D] (detached; None without prompts), div / cst [] (Eq. 3-4 as sums), first (mean / std /
+        u / u_units / probs of step 0, [N_c, N, ...]) and action_std [] (pi_phi2's mean std; detached).
         """
         # BEGIN ASSIGNMENT imagine
         H, N_c = self.cfg.horizon, self.n_c
         state = start
         feats, prompts, stds = [wm.rssm.feat(state)], [], []
-        first = {}
+        zero = torch.zeros((), device=start["deter"].device)
+        div = cst = zero
         for t in range(H):
-            # NOTE (not in the paper): both policies see sg(s_t), as in DreamerV3 and dreamerv3-torch
-            # (`actor(sg(s))`). The return still reaches a_t through the dynamics s_{t+1} = f(s_t, a_t);
-            # what is cut is the path s_t -> pi(s_t) -> a_t, which would let the actor change earlier
-            # actions just to put the policy's *input* somewhere more convenient.
+            # NOTE (not in the paper): both policies see sg(s_t), as in DreamerV3 and dreamerv3-torch. The
+            # return still reaches a_t through the dynamics s_{t+1} = f(s_t, a_t); what is cut is the path
+            # s_t -> pi(s_t) -> a_t, which would let the actor move earlier actions to reshape its own input.
             s_t = feats[-1].detach()                                    # sg(s_t) [N, F]
-            u, u_units, probs = self.prompt(s_t, generator, n=N_c)      # line 10: u [N_c, N, D]
+            u, u_units, probs = self.sample_prompts(s_t, generator, n=N_c)   # line 10: u [N_c, N, D]
             # line 11: [N_c, N, D]; s_t [N, F] is shared by the N_c prompts (broadcast inside the policy)
             mean, std = (x.expand(N_c, *x.shape[-2:]) for x in self.policy(s_t, u))
-            action = sample_action(mean, std, generator, self.cfg.action_clip_grad)   # [N_c, N, D]
-            if t == 0:                                                  # line 13: first step only
+            action = sample_action(mean, std, generator)                # [N_c, N, D]
+            if t == 0:
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
-                if u is not None and self.cfg.div_cst_prompt_grad != "both":
-                    # the same (mean, std) with no path back to pi_phi1: u is the policy's input
-                    # too, so detaching the indicators of Eq. 3-4 alone would not cut it
-                    first["mean_sg_u"], first["std_sg_u"] = (
-                        x.expand(N_c, *x.shape[-2:]) for x in self.policy(s_t, u.detach()))
+                if u is not None and N_c > 1:                           # line 13, first step only
+                    # NOTE (not in the paper): with --div_std detach L_div moves the means only. Maximising
+                    # KL[pi_n || sg(pi_k)] over std_n has no bounded optimum (once a selected dimension's std
+                    # is above the other's, L_div pushes it further up), and with Eq. 3 as printed the std at
+                    # the real states stayed 2-4x the flat actor's (results/sweep.md).
+                    div = diversity_loss(mean, std.detach() if self.cfg.div_std == "detach" else std, u)  # Eq. 3
+                    cst = consistency_loss(mean, std, u)                                                  # Eq. 4
             stds.append(std.detach().mean())
             if N_c == 1:   # one candidate (the flat variant): line 12 once, nothing to choose
                 best = torch.zeros(s_t.shape[0], dtype=torch.long, device=s_t.device)
                 state = wm.rssm.imagine_step(state, action[0], generator)                   # [N, ...]
             else:
-                # line 12: N_c next states from one batched prior step (state [N] shared by the N_c actions)
-                # NOTE (not in the paper): with --shared_noise the N_c candidates share the latent's sampling
-                # noise, so that line 14 picks the best action rather than the luckiest draw of the dynamics
-                # (independent draws make the chosen path optimistic: results/README.md, value calibration).
-                # Which candidate to keep is decided without gradient (argmax passes none anyway) ...
-                with torch.no_grad():
-                    nxt = wm.rssm.imagine_step(state, action, generator, shared_noise=self.cfg.shared_noise)  # [N_c, N, ...]
-                    best = select_best(self.value(wm.rssm.feat(nxt)))                       # line 14: [N]
+                with torch.no_grad():   # line 12: N_c next states from one batched prior step, line 14: the best
+                    nxt = wm.rssm.imagine_step(state, action, generator)                    # [N_c, N, ...]
+                    best = select_best(self.value(wm.rssm.feat(nxt)))                       # [N]
                 if self.cfg.candidate_action == "resample":
-                    # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the
-                    # best next state, so the action noise eps of the kept path is the noise the selection
-                    # favoured, and the reparameterised gradient d V / d std = (d V / d a) eps is biased
-                    # upwards wherever V is still rising in a (measured: `bench.py probe`, and a toy in
-                    # tests/test_focus.py). With --candidate_action resample (the tiny preset's default),
-                    # line 14 chooses the prompt, and the trajectory goes on with a fresh action of that
-                    # prompt's policy and its own next state. Alone it did not lower the std on
-                    # walker_stand (L_div holds it up, below); with --div_std detach it does
-                    # (results/sweep.md).
-                    action = sample_action(take(mean, best), take(std, best), generator, self.cfg.action_clip_grad)
+                    # NOTE (not in the paper): line 14 keeps the candidate whose sampled action led to the best
+                    # next state, so the kept action's noise eps is the noise the selection favoured, and the
+                    # reparameterised d V / d std = (d V / d a) eps is biased upwards (a toy in
+                    # tests/test_focus.py). Here line 14 chooses the prompt, and the trajectory goes on with a
+                    # fresh action of that prompt's policy (with --div_std detach it brought the std at the
+                    # real states down to the flat actor's: results/sweep.md).
+                    action = sample_action(take(mean, best), take(std, best), generator)
                     state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
-                else:
-                    # ... and the kept candidate's step is taken again with gradient, on its own drawn
-                    # z_t: the same numbers and gradients as one step with gradient on all N_c
-                    # candidates, but the backward pass runs on N rows instead of N_c * N (the return's
-                    # gradient is zero on the candidates thrown away; backward 281 -> 125 ms per update
-                    # at bench.py's fixed size).
+                else:   # Algorithm 1: the kept candidate's step, again with gradient, on its drawn z
                     state = wm.rssm.imagine_step(state, take(action, best), sample=take(nxt["stoch"], best))
             feats.append(wm.rssm.feat(state))
             prompts.append(None if u is None else take(u, best).detach())
-        # line 14's record of v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}), for all H steps at once: nothing in the
-        # loop reads them, and one call of each head on the [H+1, N] kept states replaces H + 1 calls on
-        # [N] rows, with as many fewer small operations (the same values, row by row)
-        # NOTE (not in the paper): reward and continue are predicted for the chosen candidates only;
-        # the others' rewards are never used.
+        # line 14's record of v(s_{t+1}), r^(s_{t+1}), c^(s_{t+1}), all H steps at once (nothing in the loop reads
+        # them). NOTE (not in the paper): rewards are predicted for the kept candidates only; line 12 predicts
+        # them for all N_c, but the others' are never used.
         feat = torch.stack(feats)                                                     # [H+1, N, F]
-        traj = {"feat": feat, "value": self.value(feat), "reward": wm.reward.mean(feat[1:]),
-                "cont": wm.cont_prob(feat[1:]), "u": None if prompts[0] is None else torch.stack(prompts)}
-        if self.use_prompt and N_c > 1:
-            # NOTE (not in the paper): with --div_std detach (the tiny preset's default), L_div's KLs
-            # see the std as a constant, so that the diversity term moves the means only. Maximising
-            # KL[pi_n || sg(pi_k)] over std_n has no bounded optimum: once a selected dimension's std is
-            # above the unselected one's, L_div pushes it further up. Measured at 50K frames on
-            # walker_stand with Eq. 3 as printed (3 seeds, `bench.py probe`): the std at the real states
-            # that start imagination is 0.91 / 0.86 / 0.43, the flat actor's 0.19 / 0.65 / 0.16, and
-            # L_div pushes it up on 80-88% of the elements it reaches. With this and
-            # --candidate_action resample, 0.21 / 0.40 / 0.22 (results/sweep.md).
-            # Section 3.3: "we do not stop the gradient at u_n" (--div_cst_prompt_grad both). With "div",
-            # L_cst reaches pi_phi1 no more; with "none", neither term does (u detached in the
-            # indicators and as the policy's input)
-            mode = self.cfg.div_cst_prompt_grad
-            with_u = (first["mean"], first["std"], first["u"])                           # into pi_phi1
-            without_u = (first.get("mean_sg_u"), first.get("std_sg_u"), first["u"].detach())
-            mean_d, std_d, u_d = with_u if mode in ("both", "div") else without_u
-            mean_c, std_c, u_c = with_u if mode == "both" else without_u
-            if self.cfg.div_cst_indicator == "constant":
-                # I(u = 1), I(u = 0) as indicator functions: constants, so u reaches pi_phi1 through the
-                # policy's input alone (a NOTE at the flag in config.py)
-                u_d, u_c = u_d.detach(), u_c.detach()
-            if self.cfg.div_std == "detach":
-                std_d = std_d.detach()
-            elif self.cfg.div_std == "unit":
-                # NOTE (not in the paper): L_div's KLs measured at unit std: KL = (m_n - m_k)^2 / 2, at
-                # most 2 per pair and dimension (the means are in [-1, 1]). Eq. 3's KL divides the mean
-                # difference by the other policy's variance, so as pi_phi2 sharpens (std at the real
-                # states 0.88 -> 0.12 over a flat walker_stand run) the same difference weighs ~54x more,
-                # while the return term stays normalised by S: L_div's weight relative to the return grows
-                # over training (a NOTE at the flag in config.py has the measurements)
-                std_d = torch.ones_like(std_d)
-            traj["div"] = diversity_loss(mean_d, std_d, u_d)                             # Eq. 3
-            traj["cst"] = consistency_loss(mean_c, std_c, u_c)                           # Eq. 4
-            if self.cfg.div_cst_norm == "mean":
-                traj["div"] = per_pair_and_dim(traj["div"], N_c, self.action_dim)
-                traj["cst"] = per_pair_and_dim(traj["cst"], N_c, self.action_dim)
-        else:
-            traj["div"] = traj["cst"] = torch.zeros((), device=start["deter"].device)
-        traj["first"] = first
-        traj["action_std"] = torch.stack(stds).mean()                  # diagnostics: mean std of pi_phi2
-        return traj
+        return {"feat": feat, "value": self.value(feat), "reward": wm.reward.mean(feat[1:]),
+                "cont": wm.cont_prob(feat[1:]), "u": None if prompts[0] is None else torch.stack(prompts),
+                "div": div, "cst": cst, "first": first, "action_std": torch.stack(stds).mean()}
         # END ASSIGNMENT imagine
 
     # -- Algorithm 1, line 16: Eq. 5 ---------------------------------------------------------------
@@ -604,27 +514,16 @@ class Focus(nn.Module):
         return normal_entropy(std)                                             # [H, N]
         # END ASSIGNMENT actor_loss
 
-    def update(self, wm, post, generator=None, replay=None, rewarded=None):
-        """One actor and one critic step on imagined trajectories from posterior states `post` [B, T, ...].
-
-        replay: the world model's batch (its reward, cont, is_first [B, T]), for --repval_scale > 0.
-        rewarded: whether the replay buffer holds a non-zero reward (Replay.rewarded()), for --div_cst_gate_by reward."""
+    def update(self, wm, post, generator=None):
+        """One actor and one critic step (Eq. 5) on imagined trajectories from posterior states `post` [B, T, ...]."""
         cfg = self.cfg
-        if cfg.repval_scale > 0 and replay is None:
-            raise ValueError("--repval_scale > 0 trains the critic on the replayed rewards too: pass the batch as replay=")
-        gate_by_reward = cfg.div_cst_gate and cfg.div_cst_gate_by == "reward"
-        if gate_by_reward and rewarded is None:
-            raise ValueError("--div_cst_gate_by reward opens the gate at the replay's first non-zero reward: "
-                             "pass replay.rewarded() as rewarded=")
-        # NOTE (not in the paper): Algorithm 1 line 8 draws a fresh observation o_1 from the buffer; we
-        # start from the posterior states of the world-model batch just trained on (DreamerV3), which
-        # saves a second pass of the encoder and the filter.
+        # NOTE (not in the paper): Algorithm 1 line 8 draws a fresh observation o_1 from the buffer; we start
+        # from posterior states of the world-model batch just trained on (DreamerV3), which saves a second
+        # pass of the encoder and the filter; the tiny preset takes a random --imag_starts of its B*T states.
         start = {k: v.detach().flatten(0, 1) for k, v in post.items()}  # [B*T, ...]
         if 0 < cfg.imag_starts < start["deter"].shape[0]:
-            # NOTE (not in the paper): the tiny preset imagines from a random subset of the B*T states.
-            n = start["deter"].shape[0]
-            idx = torch.randperm(n, generator=generator, device=start["deter"].device)[:cfg.imag_starts]
-            start = {k: v[idx] for k, v in start.items()}
+            idx = torch.randperm(start["deter"].shape[0], generator=generator, device=start["deter"].device)
+            start = {k: v[idx[:cfg.imag_starts]] for k, v in start.items()}
 
         # ---- actor: L_div + L_cst - V^lambda / S - eta * H(a | s, sg(u)) --------------------------
         with frozen(wm, self.critic):   # world model and critic are not trained by the actor loss
@@ -634,18 +533,21 @@ class Focus(nn.Module):
         weight = imagination_weights(traj["cont"], cfg.gamma)                  # [H, N]
         self.retnorm.update(ret)
         S = self.retnorm.scale()
-        div_scale, cst_scale = cfg.div_scale, cfg.cst_scale
-        if cfg.div_cst_gate:
-            # NOTE (not in the paper): L_div and L_cst weighted by min(1, P95 - P5) of the returns, so that they
-            # cannot act alone while every return is 0 (before the first reward), where L_div saturates
-            # pi_phi2's tanh mean at the edge of the box (`bench.py noreward`; the NOTE at the flag in config.py)
-            # (--div_cst_gate_by reward: 0 until a replayed step is rewarded, then 1; a Python float, so that an
-            # open gate leaves every number as without the gate)
-            gate = (1.0 if rewarded else 0.0) if gate_by_reward else self.retnorm.spread().clamp(0.0, 1.0)
-            div_scale, cst_scale = div_scale * gate, cst_scale * gate
-        loss_actor = actor_loss(ret, S, entropy, weight, traj["div"], traj["cst"], cfg.eta, div_scale,
-                                cst_scale, baseline=traj["value"][:-1] if cfg.actor_baseline else None,
-                                div_cst_retnorm=cfg.div_cst_retnorm)
+        # The weight of L_div and L_cst, all in one place. Eq. 5 adds their sums at weight 1 to V^lambda; here:
+        #   / (N_c^2 D)               --div_cst_norm mean: a mean per prompt pair and dimension (per_pair_and_dim)
+        #   * div_scale, cst_scale    the ablation's weights (1, as Eq. 5)
+        #   * gate = min(1, P95 - P5) --div_cst_gate (NOTE below); 1 without it
+        #   / S                       --div_cst_retnorm: on the return's scale (actor_loss)
+        div, cst = traj["div"], traj["cst"]                                    # Eq. 3, Eq. 4 as sums
+        if cfg.div_cst_norm == "mean":
+            div, cst = per_pair_and_dim(div, self.n_c, self.action_dim), per_pair_and_dim(cst, self.n_c, self.action_dim)
+        # NOTE (not in the paper): before the first reward every imagined return is 0 or nearly, so Eq. 5's actor
+        # loss is L_div + L_cst - eta * H alone, and L_div drives pi_phi2's tanh mean to the edge of the action
+        # box, where it passes no gradient (on finger_spin seeds whose prefill held no reward, FOCUS scored 0;
+        # `python diagnose.py noreward`, results/sweep.md). The gate opens as the returns spread.
+        gate = self.retnorm.spread().clamp(0.0, 1.0) if cfg.div_cst_gate else 1.0
+        loss_actor = actor_loss(ret, S, entropy, weight, div, cst, cfg.eta, cfg.div_scale * gate,
+                                cfg.cst_scale * gate, div_cst_retnorm=cfg.div_cst_retnorm)
         self.actor_opt.zero_grad(set_to_none=True)
         loss_actor.backward()
         actor_params = [p for g in self.actor_opt.param_groups for p in g["params"]]
@@ -658,26 +560,6 @@ class Focus(nn.Module):
             slow_target = self.slow_critic.mean(feat)                          # [H, N]
         loss_critic = critic_loss(self.critic.logits(feat), ret, slow_target, weight, self.critic.bins,
                                   cfg.slow_critic_scale)
-        repval = None
-        if cfg.repval_scale > 0:
-            # NOTE (not in the paper): Eq. 5 trains the critic on imagined trajectories only, so nothing
-            # ties its values to the rewards the agent really gets. This adds the same loss on the replayed
-            # window's posterior states, against lambda-returns of the replayed rewards (replay_lambda_return,
-            # bootstrapped with the critic's own values), at weight --repval_scale: the replay value loss of
-            # DreamerV3's later version (0.3 there; it bootstraps with the imagined returns of each replayed
-            # state, which here exist only for the --imag_starts subset). Measured on humanoid_stand (50K frames,
-            # one seed each; results/sweep.md, "A critic with nothing real to hold on to"): the critic's value at
-            # the real states 10.7 against 40.9 without it (FOCUS), 22.1 against 35.4 (flat), where the returns
-            # obtained from them are 0.1-0.2: less optimistic, not calibrated (its targets bootstrap from the
-            # critic itself), and neither run learned, so the default stays 0 (Eq. 5).
-            rep_feat = wm.rssm.feat({k: v.detach() for k, v in post.items()})         # [B, T, F]
-            rep_logits = self.critic.logits(rep_feat)      # one critic pass: the loss's logits and, detached, v(s_t)
-            with torch.no_grad():
-                rep_ret, rep_weight = replay_lambda_return(replay["reward"], self.critic.mean_of_logits(rep_logits),
-                                                           replay["cont"], replay["is_first"], cfg.gamma, cfg.lam)
-                rep_slow = self.slow_critic.mean(rep_feat)
-            repval = critic_loss(rep_logits, rep_ret, rep_slow, rep_weight, self.critic.bins, cfg.slow_critic_scale)
-            loss_critic = loss_critic + cfg.repval_scale * repval
         self.critic_opt.zero_grad(set_to_none=True)
         loss_critic.backward()
         critic_grad = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.ac_clip)
@@ -685,29 +567,28 @@ class Focus(nn.Module):
         with torch.no_grad():   # slow critic <- EMA of the critic
             for p_slow, p in zip(self.slow_critic.parameters(), self.critic.parameters()):
                 p_slow.lerp_(p, cfg.slow_critic_rate)
-
-        metrics = {
-            "actor_loss": loss_actor.item(), "critic_loss": loss_critic.item(),
-            "L_div": traj["div"].item(), "L_cst": traj["cst"].item(),
-            "policy_entropy": entropy.mean().item(), "return_scale": S.item(),
-            "imag_return": ret.mean().item(), "imag_reward": traj["reward"].mean().item(),
-            "value_error": (traj["value"][:-1] - ret).abs().mean().item(),
-            "actor_grad_norm": actor_grad.item(), "critic_grad_norm": critic_grad.item(),
-            "action_std": traj["action_std"].item(), "imag_value": traj["value"].mean().item(),
-            # the std at the real states imagination starts from: the std the agent acts with
-            "action_std_start": traj["first"]["std"].detach().mean().item(),
-            # and how far its mean sits towards the edge of the action box (tanh: |mean| -> 1 is saturated,
-            # where no gradient moves it any more)
-            "action_mean_abs_start": traj["first"]["mean"].detach().abs().mean().item(),
-        }
+        losses = {"actor_loss": loss_actor, "critic_loss": loss_critic, "L_div": div, "L_cst": cst,
+                  "actor_grad_norm": actor_grad, "critic_grad_norm": critic_grad, "return_scale": S}
         if cfg.div_cst_gate:   # the weight the gate gave L_div and L_cst (1: open, as Eq. 5)
-            metrics["div_cst_gate"] = float(gate)
-        if repval is not None:
-            metrics["repval_loss"] = repval.item()
-            metrics["replay_return"] = (rep_ret * rep_weight).sum().item() / max(rep_weight.sum().item(), 1.0)
+            losses["div_cst_gate"] = gate
+        return self.metrics(traj, ret, entropy, losses)
+
+    def metrics(self, traj, ret, entropy, losses):
+        """The update's numbers for metrics.jsonl (floats; per-unit lists for the prompts)."""
+        first = traj["first"]
+        out = {k: v.item() if torch.is_tensor(v) else float(v) for k, v in losses.items()}
+        out.update({
+            "policy_entropy": entropy.mean().item(), "imag_return": ret.mean().item(),
+            "imag_reward": traj["reward"].mean().item(), "imag_value": traj["value"].mean().item(),
+            "value_error": (traj["value"][:-1] - ret).abs().mean().item(),
+            "action_std": traj["action_std"].item(),
+            # the std at the real states imagination starts from (the std the agent acts with), and how far
+            # its mean sits towards the edge of the action box (tanh: |mean| -> 1 is saturated)
+            "action_std_start": first["std"].detach().mean().item(),
+            "action_mean_abs_start": first["mean"].detach().abs().mean().item()})
         if self.use_prompt:
-            freq = traj["first"]["u_units"].detach().round().mean((0, 1))      # [U] selection frequency
-            metrics["prompt_density"] = freq.mean().item()
-            metrics["pref_freq"] = freq.tolist()
-            metrics["pref_prob"] = traj["first"]["probs"].detach().mean((0, 1)).tolist()
-        return metrics
+            freq = first["u_units"].detach().round().mean((0, 1))              # [U] selection frequency
+            out["prompt_density"] = freq.mean().item()
+            out["pref_freq"] = freq.tolist()
+            out["pref_prob"] = first["probs"].detach().mean((0, 1)).tolist()
+        return out

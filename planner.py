@@ -18,7 +18,6 @@ import math
 import torch
 
 from focus import sample_action
-from world_model import gumbel_noise
 
 
 def smc_log_weights(rewards, values, gamma):  # Eq. 6
@@ -66,36 +65,27 @@ class SMCPlanner:
             line 25-29   for h = 0 .. L-1:  a_n ~ pi_phi2(s_n, u_n) (sample_action),
                          s_n' ~ p(s' | s_n, a_n) (imagine_step), log w_n += r^(s_n') + gamma v(s_n') - v(s_n)
                          (smc_log_weights on that one step), then s_n <- s_n'
-            line 31-32   n ~ Categorical(logits = log w / temperature), the action = particle n's first action
+            line 31-32   n ~ Categorical(logits = log w), the action = particle n's first action
 
-        The temperature is cfg.smc_temp, times the return scale S when cfg.smc_retnorm (both NOTEs).
-        Options: cfg.smc_loglik adds log pi_phi2(a | s, u) to log w each step; cfg.smc_resample
-        resamples the particles (with their prompts and first actions) after every step but the last
-        and resets log w; cfg.smc_shared_noise gives all particles one Gumbel noise draw [G, K] for
-        their latents at each step. The solution defines `log_w` [N_p], `n` (the drawn particle), `root` [N_p]
-        (which particle's first action each one carries), `u_units` and `probs` (None without prompts):
-        the info below reads them. All randomness from `generator`.
+        Option (Section 4.5): cfg.smc_loglik adds log pi_phi2(a | s, u) to log w at each step. The
+        solution defines `log_w` [N_p], `n` (the drawn particle), `u_units` and `probs` (None without
+        prompts): the info below reads them. All randomness from `generator`.
         """
         wm, agent, cfg = self.wm, self.agent, self.cfg
         N_p, L = cfg.n_p, cfg.plan_horizon
         # BEGIN ASSIGNMENT smc_planning
         s = _repeat(state, N_p)                                     # line 23: all particles start at s_t
         feat = wm.rssm.feat(s)                                      # [N_p, F]
-        u, u_units, probs = agent.prompt(feat, generator)           # line 22: u_n, fixed over the horizon
+        u, u_units, probs = agent.sample_prompts(feat, generator)   # line 22: u_n, fixed over the horizon
         value = agent.value(feat)                                   # v(s_t) [N_p]
         log_w = torch.zeros(N_p, device=feat.device)                # line 24: w_n = 1
-        root = torch.arange(N_p, device=feat.device)                # which first action each particle carries
         first_action = None
         for h in range(L):                                          # line 25
             mean, std = agent.policy(feat, u)                       # line 26: a ~ pi_phi2(s, u_n)
             a = sample_action(mean, std, generator)                 # [N_p, D]
             if first_action is None:
                 first_action = a
-            # option: the particles share the latent's sampling noise (common random numbers, a NOTE below)
-            noise = None
-            if cfg.smc_shared_noise:                                # one [G, K] draw for all N_p particles
-                noise = gumbel_noise(feat.new_empty(wm.rssm.groups, wm.rssm.classes), generator)
-            s = wm.rssm.imagine_step(s, a, generator, noise=noise)  # line 27: s' ~ p(s' | s, a)
+            s = wm.rssm.imagine_step(s, a, generator)               # line 27: s' ~ p(s' | s, a)
             feat = wm.rssm.feat(s)
             reward, next_value = wm.reward.mean(feat), agent.value(feat)
             # lines 28-29: log w += A = r + gamma v(s') - v(s): Eq. 6 over a horizon of one step
@@ -105,35 +95,13 @@ class SMCPlanner:
             if cfg.smc_loglik:   # option: the control-as-inference term the paper leaves out (Sec. 4.5)
                 log_w = log_w + _normal_log_prob(a, mean, std)
             value = next_value
-            if cfg.smc_resample and h < L - 1:   # option (Piche et al. 2018): resample, reset weights
-                idx = torch.multinomial(torch.softmax(log_w, 0), N_p, replacement=True, generator=generator)
-                s = {k: v[idx] for k, v in s.items()}
-                feat, value, root = feat[idx], value[idx], root[idx]
-                u = None if u is None else u[idx]
-                log_w = torch.zeros_like(log_w)
-        # NOTE (not in the paper): --smc_shared_noise gives all particles one draw of the latent's noise per
-        # step (common random numbers, as --shared_noise does for line 14's candidates), so that log w could
-        # rank the particles' actions rather than the luck of their imagined draws. Measured with `bench.py
-        # smcrank` (each particle's actions executed in the real env; 100 states of one walker_stand episode,
-        # three checkpoints): the rank correlation of log w with the particles' real log w went 0.13 / -0.03 /
-        # 0.25 -> 0.20 / 0.02 / 0.21 and the draw's real gain over a uniform draw -0.21 / -0.23 / +0.09 -> +0.16 /
-        # +0.03 / +0.23 (standard errors 0.03-0.29; a perfect ranking gains 1.4-4.9): the dynamics' noise is
-        # not what keeps SMC from ranking its particles, so the default stays Eq. 6's own draw per particle.
-        # NOTE (not in the paper): Eq. 6 weighs by exp(A) in raw reward units, so how greedy the draw
-        # is depends on the task's reward scale. `--smc_temp` and `--smc_retnorm` divide the log-weights
-        # by a temperature and by the actor's return scale S (DreamerV3's return normalisation);
-        # the defaults (1, off) are Eq. 6 as printed. Trained with log w / S (50K, seeds 0-2, results/sweep.md,
-        # "What in training with SMC costs?") the draw is all but uniform at the end of a run (64 particles'
-        # effective sample size 61.5-64, against 1.3-54 raw) and the returns are no higher: reacher_easy 308.9
-        # against 470.4, walker_stand 541.1 against 620.2 with Eq. 6 on the same seeds.
-        log_w = log_w / (cfg.smc_temp * (agent.retnorm.scale() if cfg.smc_retnorm else 1.0))
         n = _draw(log_w, generator)                                 # line 31: tau_n ~ Categorical(w)
-        action = first_action[root[n]]                              # line 32: its first action
+        action = first_action[n]                                    # line 32: its first action
         # END ASSIGNMENT smc_planning
         w = torch.softmax(log_w, 0)
-        info = {"log_weights": log_w, "index": root[n], "ess": 1.0 / (w ** 2).sum()}
+        info = {"log_weights": log_w, "index": n, "ess": 1.0 / (w ** 2).sum()}
         if u_units is not None:
-            info["prompt"] = u_units[root[n]]                       # chosen prompt over control units [U]
+            info["prompt"] = u_units[n]                             # chosen prompt over control units [U]
             info["probs"] = probs[0]                                # pi_phi1(s_t) Bernoulli probabilities [U]
         return action, info
 
@@ -150,7 +118,7 @@ class PolicyPlanner:
     @torch.no_grad()
     def act(self, state, generator=None):
         feat = self.wm.rssm.feat(state)                            # [1, F]
-        u, u_units, probs = self.agent.prompt(feat, generator)
+        u, u_units, probs = self.agent.sample_prompts(feat, generator)
         mean, std = self.agent.policy(feat, u)
         action = sample_action(mean, std, generator)[0]
         info = {} if u_units is None else {"prompt": u_units[0], "probs": probs[0]}
@@ -173,7 +141,14 @@ def rollout_return(wm, agent, state, actions, gamma, generator=None):
 
 
 class CEMPlanner:
-    """Cross-entropy method: sample sequences from N(mean, std), refit to the top `cem_elites`."""
+    """Cross-entropy method: sample sequences from N(mean, std), refit to the top `cem_elites`.
+
+    NOTE (not in the paper): Fig. 5c names CEM without its details. Ours is the textbook CEM over action
+    sequences, as a pure search baseline: it uses neither policy (no prompts, no policy samples), starts
+    every decision from N(0, 1) (no warm start), scores a sequence by its imagined return with the critic's
+    value at the end (rollout_return), floors the std at 0.05 so that the search cannot collapse to one
+    sequence, and executes the refit mean's first action (not a sample).
+    """
 
     def __init__(self, wm, agent, cfg):
         self.wm, self.agent, self.cfg = wm, agent, cfg
@@ -217,7 +192,7 @@ class MPPIPlanner:
         s = _repeat(state, P)
         for h in range(L):
             feat = wm.rssm.feat(s)
-            u, _, _ = agent.prompt(feat, generator)
+            u, _, _ = agent.sample_prompts(feat, generator)
             pi_actions[h] = sample_action(*agent.policy(feat, u), generator).clamp(-1, 1)
             s = wm.rssm.imagine_step(s, pi_actions[h], generator)
         mean = torch.zeros(L, D, device=dev)

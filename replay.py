@@ -27,7 +27,6 @@ class Replay:
         self.episodes: list[dict] = []
         self.steps = 0  # total stored rows over all episodes
         self._ends = None  # cumulative episode lengths (where each episode ends in the stream), cached
-        self._rewarded = None  # whether any stored reward is non-zero (rewarded()), cached
 
     def __len__(self) -> int:
         return self.steps
@@ -68,14 +67,7 @@ class Replay:
         # (an episode longer than the capacity would otherwise vanish on arrival).
         while self.steps > self.capacity and len(self.episodes) > 1:
             self.steps -= self.episodes.pop(0)["obs"].shape[0]
-        self._ends = self._rewarded = None
-
-    def rewarded(self) -> bool:
-        """Whether any stored step has a non-zero reward (what opens --div_cst_gate_by reward). It follows the
-        buffer: an episode the FIFO drops takes its rewards with it. Cached until the next add_episode."""
-        if self._rewarded is None:
-            self._rewarded = any(bool(ep["reward"].ne(0).any()) for ep in self.episodes)
-        return self._rewarded
+        self._ends = None
 
     def sample(self, B: int, T: int, generator: torch.Generator | None = None) -> dict:
         """B windows of T consecutive rows -> dict of [B, T, ...] tensors.
@@ -123,6 +115,6 @@ class Replay:
     def load_state_dict(self, d: dict) -> None:
         # Start empty, then re-add every episode: add_episode re-checks each one.
         self.capacity, self.episodes, self.steps = int(d["capacity"]), [], 0
-        self._ends = self._rewarded = None
+        self._ends = None
         for ep in d["episodes"]:
             self.add_episode(ep)

@@ -54,11 +54,6 @@ def task_error(task):
     return None
 
 
-def validate(cfg):
-    """config.validate with the task names of envs.py."""
-    config.validate(cfg, check_task=task_error)
-
-
 def parse_args(argv=None):
     """config.parse_args with the task names of envs.py."""
     return config.parse_args(argv, check_task=task_error)
@@ -214,8 +209,6 @@ def load_checkpoint(path, wm, agent, replay, generators):
         replay.load_state_dict(ckpt["replay"])
         torch.set_rng_state(ckpt["torch_rng"])
         for k, g in generators.items():
-            if k == "act" and k not in ckpt["generators"]:   # from before acting had a generator of its own:
-                continue                                     # it starts from its seed
             g.set_state(ckpt["generators"][k])
         if "cuda_rng" in ckpt and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
@@ -258,8 +251,6 @@ def make_plots(logdir, unit_names, trace=None):
                    "discounted return obtained from s_t": curve("calib_return"),
                    "imagined lambda-return (critic target)": curve("imag_return"),
                    "return scale S": curve("return_scale")}
-    if any("replay_return" in r for r in rows):   # --repval_scale: the critic's second target
-        calibration["replay lambda-return (critic target, --repval_scale)"] = curve("replay_return")
     plots.line_plot(calibration,
                     "Value calibration (first 100 decisions of each training episode)", "env frames",
                     "value", logdir / "plots" / "value_calibration.png")
@@ -311,9 +302,8 @@ def env_options(cfg):
 
 
 def build(cfg, env):
-    """World model, FOCUS agent and planner for `env`, on cfg.device."""
+    """World model and FOCUS agent for `env`, on cfg.device."""
     from focus import Focus
-    from planner import make_planner
     from world_model import WorldModel
     device = torch.device(cfg.device)
     prior = parse_prior_logits(cfg.prior_logits)
@@ -325,7 +315,7 @@ def build(cfg, env):
     wm = WorldModel(env.obs_shape, env.action_dim, cfg).to(device)
     agent = Focus(wm.rssm.feat_dim, env.action_dim, env.control_units, cfg, prior_logits).to(device)
     # (the optimisers were created with the modules; .to() moves parameters in place, so they still match)
-    return wm, agent, make_planner(cfg, wm, agent)
+    return wm, agent
 
 
 def update(cfg, wm, agent, replay, generators, device):
@@ -335,7 +325,7 @@ def update(cfg, wm, agent, replay, generators, device):
     t0 = time.perf_counter()
     post, metrics = wm.update(batch)                                   # lines 5-6
     t1 = time.perf_counter()
-    metrics.update(agent.update(wm, post, generators["model"], replay=batch, rewarded=replay.rewarded()))  # lines 7-16
+    metrics.update(agent.update(wm, post, generators["model"]))       # lines 7-16
     t2 = time.perf_counter()
     for k, v in metrics.items():
         if isinstance(v, float) and not math.isfinite(v):
@@ -353,31 +343,69 @@ def mean_metrics(history):
     return out
 
 
+class RunLog:
+    """metrics.jsonl: one line every log_every frames (and one per evaluation), each the mean of every update's
+    metrics and of every finished episode's numbers since the line before, with the counters and speed."""
+
+    def __init__(self, path, counters, replay, log_every):
+        self.file, self.counters, self.replay, self.log_every = open(path, "a"), counters, replay, log_every
+        self.updates, self.returns, self.calibration, self.planner_stats = [], [], [], []
+        self.session_start, self.start_steps = time.time(), counters["env_steps"]
+        self.start_wall = self.session_start - counters["wall_s"]     # wall_s counts over resumes
+        self.last = (time.time(), counters["env_steps"])
+
+    def episode(self, rec, gamma):
+        """A finished episode: its return, value calibration and SMC statistics go into the next line."""
+        self.returns.append(rec.ret)
+        for out, numbers in ((self.calibration, rec.calibration(gamma)), (self.planner_stats, rec.planner_stats())):
+            if numbers:
+                out.append(numbers)
+
+    def write(self, extra=None):
+        c, now = self.counters, time.time()
+        row = {"step": c["updates"], "env_steps": c["env_steps"], "wall_s": now - self.start_wall,
+               "fps": (c["env_steps"] - self.last[1]) / max(now - self.last[0], 1e-9),
+               "fps_run": (c["env_steps"] - self.start_steps) / max(now - self.session_start, 1e-9),
+               "episodes": c["episodes"], "replay_steps": len(self.replay)}
+        if self.updates:
+            row.update(mean_metrics(self.updates))
+            row["updates_per_s"] = len(self.updates) / max(now - self.last[0], 1e-9)
+        if self.returns:
+            row["episode_return"] = sum(self.returns) / len(self.returns)
+        for numbers in (self.calibration, self.planner_stats):
+            if numbers:
+                row.update(mean_metrics(numbers))
+        row.update(extra or {})
+        self.file.write(json.dumps(row) + "\n")
+        self.file.flush()
+        for numbers in (self.updates, self.returns, self.calibration, self.planner_stats):
+            numbers.clear()
+        # the next periodic line at the next multiple of log_every (not log_every after this line, which
+        # would drift the grid by every evaluation line and by the first line's frame 2)
+        c["next_log"] = (c["env_steps"] // self.log_every + 1) * self.log_every
+        self.last = (now, c["env_steps"])
+
+    def write_if_due(self):
+        if self.counters["env_steps"] >= self.counters["next_log"]:
+            self.write()
+
+
 def train(cfg, resume=False):
     import envs
     from tqdm import tqdm
     from planner import make_planner
-    logdir = Path(cfg.logdir)
-    device = torch.device(cfg.device)
+    logdir, device = Path(cfg.logdir), torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     # NOTE (not in the paper): acting draws from a generator of its own, so that the learner's random numbers
-    # (imagination starts, prompts, actions and latents in imagination) do not depend on the planner: SMC draws
-    # N_p prompts and L x N_p actions and latents per decision, the policy alone one prompt and one action, and
-    # with one shared generator a run with planning and one without imagined with different random numbers
-    # from their first acted step on. With its own generator a with / without pair differs only through the
-    # data it collects. It changes no distribution, only which random numbers a run draws. How far those alone
-    # move a run: SMC with a uniform draw (which executes a sample of the policy) ended at 272-811 on
-    # reacher_easy seeds 0-3 with the shared generator, runs without planning at 505-730 (results/sweep.md,
-    # "What in training with SMC costs?").
+    # (imagination starts, prompts, actions and latents) do not depend on who acts: a run with planning and one
+    # without then differ only through the data they collect (results/sweep.md measured how far random numbers
+    # alone move a run). Evaluations draw from a fresh generator each (eval_generator).
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed),                  # replay, random actions
                   "model": torch.Generator(device=device).manual_seed(cfg.seed + 1),  # the learner's imagination
-                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # collecting (--collect)
-    # Evaluations draw from a fresh generator each (eval_generator), so that how often and with what a run is
-    # evaluated changes nothing in what it learns.
-    env_kwargs = env_options(cfg)
-    probe = envs.make_env(cfg.task, seed=cfg.seed, **env_kwargs)   # sizes and unit names for build()
+                  "act": torch.Generator(device=device).manual_seed(cfg.seed + 3)}    # collecting
+    probe = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))   # sizes and unit names for build()
     try:
-        wm, agent, planner = build(cfg, probe)
+        wm, agent = build(cfg, probe)
     except ValueError as e:      # e.g. --prior_logits names that are not control units of this task
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
@@ -399,98 +427,32 @@ def train(cfg, resume=False):
 
     # NOTE (not in the paper): the training env is seeded by (seed, episodes so far), so a resumed run
     # continues with fresh, reproducible episodes (a simulator state cannot be saved mid-episode).
-    env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_kwargs)
-    # Who collects: --collect policy (the tiny preset): pi_phi1, pi_phi2 alone, a NOTE in config.py;
-    # --collect planner: the planner, Algorithm 1 line 18 (the paper preset). Evaluations always use the planner.
-    collector = planner if cfg.collect == "planner" else make_planner(dataclasses.replace(cfg, planner="policy"), wm, agent)
+    env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_options(cfg))
+    # who collects (--collect): the policy alone (tiny, a NOTE in config.py) or the planner (Algorithm 1 line 18)
+    collector = make_planner(cfg if cfg.collect == "planner" else dataclasses.replace(cfg, planner="policy"), wm, agent)
     acting = Acting(wm, collector, env.action_dim, device)
-    metrics_file = open(logdir / "metrics.jsonl", "a")
-    history, episode_returns, latest = [], [], None   # metrics since the last log line; the newest update
-    calibration = []                                  # value calibration of the episodes since then
-    planner_stats = []                                # SMC's effective sample size in those episodes
+    runlog = RunLog(logdir / "metrics.jsonl", counters, replay, cfg.log_every)
     safe = dict(counters)            # counters as of the last finished episode (what a checkpoint keeps)
-    session_start, start_steps = time.time(), counters["env_steps"]
-    start_wall = session_start - counters["wall_s"]     # wall_s counts over resumes
-    last_ckpt, last_log = time.time(), (time.time(), counters["env_steps"])
+    last_ckpt, latest = time.time(), None
     bar = tqdm(total=cfg.steps, initial=counters["env_steps"], unit="frame", dynamic_ncols=True,
                desc=f"{cfg.task} {cfg.planner}" + (" (collecting: policy)" if cfg.collect == "policy" else ""))
 
     def checkpoint():
-        safe["wall_s"] = time.time() - start_wall
+        safe["wall_s"] = time.time() - runlog.start_wall
         save_checkpoint(logdir / "checkpoint.pt", wm, agent, replay, safe, generators)
-
-    def log(extra=None):
-        """One metrics.jsonl line: counters, speed, the mean of every metric since the last line."""
-        nonlocal last_log
-        now = time.time()
-        row = {"step": counters["updates"], "env_steps": counters["env_steps"], "wall_s": now - start_wall,
-               "fps": (counters["env_steps"] - last_log[1]) / max(now - last_log[0], 1e-9),
-               "fps_run": (counters["env_steps"] - start_steps) / max(now - session_start, 1e-9),
-               "episodes": counters["episodes"], "replay_steps": len(replay)}
-        if history:
-            row.update(mean_metrics(history))
-            row["updates_per_s"] = len(history) / max(now - last_log[0], 1e-9)
-        if episode_returns:
-            row["episode_return"] = sum(episode_returns) / len(episode_returns)
-        if calibration:
-            row.update(mean_metrics(calibration))
-        if planner_stats:
-            row.update(mean_metrics(planner_stats))
-        row.update(extra or {})
-        metrics_file.write(json.dumps(row) + "\n")
-        metrics_file.flush()
-        history.clear(), episode_returns.clear(), calibration.clear(), planner_stats.clear()
-        # the next periodic line at the next multiple of log_every (not log_every after this line, which
-        # would drift the grid by every evaluation line and by the first line's frame 2)
-        counters["next_log"] = (counters["env_steps"] // cfg.log_every + 1) * cfg.log_every
-        last_log = (now, counters["env_steps"])
-
-    def log_if_due():
-        """The periodic line, every log_every frames."""
-        if counters["env_steps"] >= counters["next_log"]:
-            log()
-
-    def episode_finished(rec):
-        """Bookkeeping of a finished episode: counters, its return and value calibration, the bar."""
-        counters["episodes"] += 1
-        episode_returns.append(rec.ret)
-        calib = rec.calibration(cfg.gamma)
-        if calib:
-            calibration.append(calib)
-        stats = rec.planner_stats()
-        if stats:
-            planner_stats.append(stats)
-        bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
-                        "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
-
-    def evaluate_and_checkpoint_if_due():
-        """Between episodes: evaluation every eval_every frames, a checkpoint every checkpoint_every_s."""
-        nonlocal safe, last_ckpt
-        if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
-            log_if_due()   # the training line first, so that its fps and updates_per_s leave out the evaluation
-            result = run_eval(cfg, wm, agent)
-            while counters["next_eval"] <= counters["env_steps"]:
-                counters["next_eval"] += cfg.eval_every
-            bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
-            log(result)
-        safe = dict(counters)
-        if time.time() - last_ckpt > cfg.checkpoint_every_s:
-            checkpoint()
-            last_ckpt = time.time()
 
     # ===================================== Algorithm 1 =====================================
     try:
-        # prefill (line 1) is made of whole random episodes: the planner takes over at the first
-        # episode that starts after `prefill` frames
+        # line 1: the prefill is made of whole random episodes; the agent acts from the first episode
+        # that starts after `prefill` frames
         obs = env.reset()
-        rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
+        rec, prefill_over = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
         while counters["env_steps"] < cfg.steps:
-            # ---- lines 20-33: act (random actions during prefill, line 1) ----
+            # ---- lines 20-33: act (random actions during the prefill) ----
             value = ess = None
-            if use_planner:
+            if prefill_over:
                 action, act_info = acting(obs, generators["act"])
-                value = act_info["value"]
-                ess = act_info["ess"].item() if "ess" in act_info else None
+                value, ess = act_info["value"], (act_info["ess"].item() if "ess" in act_info else None)
             else:
                 action = torch.rand(env.action_dim, generator=generators["cpu"]) * 2 - 1
             obs, reward, done, info = env.step(action)
@@ -499,42 +461,54 @@ def train(cfg, resume=False):
             bar.update(cfg.action_repeat)
 
             # ---- lines 3-17: train_ratio replayed steps per env frame ----
-            # NOTE (not in the paper): Algorithm 1 alternates C updates (lines 3-17) with one whole
-            # episode (lines 19-34). We interleave them as DreamerV3 does: after every env step, as many
-            # updates as the train ratio has made due, so that one knob sets the updates per frame and
-            # the policy that collects is never more than one step behind.
-            # (windows may cross episodes, but the buffer must hold at least one window of T rows)
+            # NOTE (not in the paper): Algorithm 1 alternates C updates (lines 3-17) with one whole episode
+            # (lines 19-34). We interleave them as DreamerV3 does: after every env step, as many updates as the
+            # train ratio has made due, so that one knob sets the updates per frame and the policy that collects
+            # is never more than one step behind. (The buffer must hold at least one window of T rows.)
             if counters["env_steps"] > cfg.prefill and len(replay) >= cfg.batch_length:
                 counters["updates_due"] += cfg.action_repeat * cfg.train_ratio / (cfg.batch_size * cfg.batch_length)
                 while counters["updates_due"] >= 1:
                     latest = update(cfg, wm, agent, replay, generators, device)
-                    history.append(latest)
+                    runlog.updates.append(latest)
                     counters["updates"] += 1
                     counters["updates_due"] -= 1
 
             # ---- line 35: the finished episode goes into the replay buffer; line 19: the next one ----
             if done:
                 replay.add_episode(rec.episode())
-                episode_finished(rec)
+                counters["episodes"] += 1
+                runlog.episode(rec, cfg.gamma)
+                bar.set_postfix(ret=f"{rec.ret:.1f}", **({"wm": f"{latest['wm_loss']:.2f}",
+                                "actor": f"{latest['actor_loss']:.2f}"} if latest else {}))
                 obs = env.reset()
-                rec, use_planner = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
+                rec, prefill_over = EpisodeRecorder(obs, env.action_dim), counters["env_steps"] >= cfg.prefill
                 acting.reset()
-                evaluate_and_checkpoint_if_due()
-            # after the episode's bookkeeping, so that an episode ending on this frame is in this frame's
-            # line, not in a second line at the same frame count
-            log_if_due()
+                # between episodes: an evaluation every eval_every frames, a checkpoint every checkpoint_every_s
+                if cfg.eval_episodes and counters["next_eval"] <= counters["env_steps"] < cfg.steps:
+                    runlog.write_if_due()   # the training line first: its fps leaves out the evaluation
+                    result = run_eval(cfg, wm, agent)
+                    while counters["next_eval"] <= counters["env_steps"]:
+                        counters["next_eval"] += cfg.eval_every
+                    bar.write(f"[{counters['env_steps']} frames] eval return {result['eval_return_mean']:.1f}")
+                    runlog.write(result)
+                safe = dict(counters)
+                if time.time() - last_ckpt > cfg.checkpoint_every_s:
+                    checkpoint()
+                    last_ckpt = time.time()
+            # after the episode's bookkeeping, so that an episode ending on this frame is in this frame's line
+            runlog.write_if_due()
         # ==================================== the plumbing =====================================
         # ---- the end: final evaluation with pictures, final checkpoint ----
         bar.close()
         safe = dict(counters)
         final = run_eval(cfg, wm, agent, record=True)
         trace = final.pop("trace")
-        log(final)
+        runlog.write(final)
         checkpoint()
-        metrics_file.close()
+        runlog.file.close()
         make_plots(logdir, probe.unit_names, trace)
         print(f"done: {counters['env_steps']} env frames, {counters['updates']} updates, "
-              f"{time.time() - start_wall:.0f} s; eval return {final['eval_return_mean']:.1f}; outputs in {logdir}")
+              f"{time.time() - runlog.start_wall:.0f} s; eval return {final['eval_return_mean']:.1f}; outputs in {logdir}")
         return final
     except KeyboardInterrupt:
         bar.close()
@@ -595,7 +569,7 @@ def load_trained(cfg, run_dir):
     checkpoint is an error message and exit code 2. The env (seed cfg.seed) is the caller's to close."""
     import envs
     env = envs.make_env(cfg.task, seed=cfg.seed, **env_options(cfg))
-    wm, agent, _ = build(cfg, env)
+    wm, agent = build(cfg, env)
     try:
         load_checkpoint(Path(run_dir) / "checkpoint.pt", wm, agent, Replay(cfg.replay_capacity),
                         {"cpu": torch.Generator(), "model": torch.Generator(device=cfg.device)})

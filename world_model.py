@@ -328,24 +328,17 @@ class RSSM(nn.Module):
         return self.core(x, state["deter"])
         # END ASSIGNMENT rssm_step
 
-    def imagine_step(self, state, action, generator=None, shared_noise=False, sample=None, noise=None):
+    def imagine_step(self, state, action, generator=None, sample=None):
         """Prior step: h_t = f(h_{t-1}, z_{t-1}, a_{t-1}), z_t ~ p(z_t | h_t). Shapes [N, ...];
         with action [N_c, N, A], N_c next states of each state: [N_c, N, ...].
 
-        shared_noise (with action [N_c, N, A]): the N_c samples of z_t use the same Gumbel noise
-        (common random numbers). Each is still an exact sample of its own p(z_t | h_t), but two
-        candidates differ only through their actions, not through the luck of their draws.
         sample: a one-hot z_t already drawn for these inputs (by an earlier call without gradient,
         focus.Focus.imagine): it is used instead of a new draw, with this call's straight-through
         gradient, straight_through(sample, logprobs); nothing is drawn from the generator.
-        noise: the Gumbel noise of z_t, broadcast against the logits [..., G, K] (SMC's particles, which
-        share one [G, K] draw with --smc_shared_noise); drawn here when None.
 
             h_t = self._deter_step(state, action)
             logprobs = self._dist(prior_net(h_t))              [..., G, K]   (p(z_t | h_t), unimix)
-            z_t = self._sample(logprobs, generator, noise)     [..., G, K]   (noise: the one given;
-                  else the first candidate's gumbel_noise(logprobs[0]) with shared_noise and a candidate
-                  axis, action.dim() > 2; else None: shared_noise means nothing for action [N, A])
+            z_t = self._sample(logprobs, generator)            [..., G, K]
         -> {"deter": h_t, "stoch": z_t, "logprobs": logprobs}
         """
         # BEGIN ASSIGNMENT rssm_step
@@ -353,9 +346,7 @@ class RSSM(nn.Module):
         logits = self._dist(self.prior_net(deter))
         if sample is not None:
             return {"deter": deter, "stoch": straight_through(sample, logits), "logprobs": logits}
-        if noise is None and shared_noise and action.dim() > 2:
-            noise = gumbel_noise(logits[0], generator)
-        return {"deter": deter, "stoch": self._sample(logits, generator, noise), "logprobs": logits}
+        return {"deter": deter, "stoch": self._sample(logits, generator), "logprobs": logits}
         # END ASSIGNMENT rssm_step
 
     def obs_step(self, state, prev_action, embed, is_first, generator=None, with_prior=True, noise=None):
@@ -509,7 +500,7 @@ class WorldModel(nn.Module):
                 "post": post, "prior": prior, "feat": feat}
 
     def update(self, batch):
-        """One Adam step on Eq. 8 (lr 1e-4, eps 1e-8, global-norm clip 1000, as DreamerV3)."""
+        """One Adam step on Eq. 8 (lr --wm_lr, eps --wm_eps, global-norm clip --wm_clip; DreamerV3: 1e-4, 1e-8, 1000)."""
         loss, post, metrics = self.loss(batch)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()

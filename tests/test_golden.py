@@ -77,7 +77,7 @@ def two_updates(argv):
     """Two train.update calls at the config that `argv` parses to: metrics of each, checksums after."""
     torch.manual_seed(0)
     cfg, _ = config.parse_args(argv)
-    wm, agent, _ = train.build(cfg, FakeEnv())
+    wm, agent = train.build(cfg, FakeEnv())
     replay = synthetic_replay(1)
     generators = {"cpu": torch.Generator().manual_seed(2), "model": torch.Generator().manual_seed(3)}
     out = {"updates": []}
