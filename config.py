@@ -144,7 +144,7 @@ PRESETS = {
         # Algorithm 1 line 14, Eq. 3-4 and Eq. 5 as printed
         candidate_action="keep", div_std="grad", div_cst_norm="sum", div_cst_retnorm=False, div_cst_gate=False,
         collect="planner",   # Algorithm 1 line 18: the planner acts while training too
-        imag_starts=0,       # Algorithm 1 line 8: imagination from every replayed state
+        imag_starts=0,       # imagination from every replayed state (DreamerV3; line 8 draws o_1 from the buffer)
         # DreamerV3 trains on 512 replayed steps per policy step; with action_repeat=2
         # a policy step is 2 frames, so 256 replayed steps per frame.
         train_ratio=256.0,
@@ -286,7 +286,8 @@ def parse_args(argv=None, check_task=None) -> tuple[Config, argparse.Namespace]:
     so a run continues (or is evaluated) with the sizes it was trained with.
     Any problem is reported through parser.error (exit code 2) before anything is created.
     """
-    parser = argparse.ArgumentParser(description="FOCUS on the DeepMind Control Suite (Algorithm 1).")
+    # allow_abbrev=False: a flag is named in full, so that a renamed or removed flag is an error, not a prefix
+    parser = argparse.ArgumentParser(description="FOCUS on the DeepMind Control Suite (Algorithm 1).", allow_abbrev=False)
     parser.add_argument("--config", choices=sorted(PRESETS), default=None, help="preset (default: tiny)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its checkpoint.pt")

@@ -47,10 +47,13 @@ def normal_kl(mean1, std1, mean2, std2):
 def diversity_loss(mean, std, u):  # Eq. 3
     """L_div = sum_i [ - sum_n I(u_n^i = 1) sum_k I(u_k^i = 0) KL[pi(a_n^i | s, u_n) || sg(pi(a_k^i | s, u_k))] ]
 
-    mean, std, u: [N_c, B, D] (candidate n, batch, action dimension i). I(u = 1) is read as u and
-    I(u = 0) as 1 - u, so that with a straight-through u the gradient reaches the preference policy
-    (Section 3.3: "we do not stop the gradient at u_n"). The second distribution is detached (sg).
-    Summed over dimensions and (n, k) pairs, averaged over the batch.
+    mean, std, u: [N_c, B, D] (candidate n, batch, action dimension i). The second distribution is
+    detached (sg). Summed over dimensions and (n, k) pairs, averaged over the batch.
+
+    NOTE (not in the paper): I(u = 1) is read as u and I(u = 0) as 1 - u, so that with a straight-through
+    u the gradient reaches the preference policy through the indicators too (Section 3.3: "we do not stop
+    the gradient at u_n"; an indicator function itself has no gradient). Reading them as constants was
+    measured and changed the return within the noise (results/sweep.md).
     """
     # BEGIN ASSIGNMENT diversity_loss
     # pairwise KL, first argument candidate n, second (detached) candidate k
@@ -420,26 +423,24 @@ class Focus(nn.Module):
         """Roll out H steps from start states [N, ...] with N_c candidates per step.
 
         For t = 0 .. H-1, from the current states s_t [N] (the policies see sg(s_t)):
-            line 10   N_c prompts per state          u^n ~ pi_phi1(sg(s_t))          self.sample_prompts(.., n=N_c)
-            line 11   one action per prompt          a^n ~ pi_phi2(sg(s_t), u^n)     self.policy, sample_action
-            line 13   at t = 0 only: L_div (Eq. 3), L_cst (Eq. 4) of the N_c (mean, std, u); with
-                      cfg.div_std == "detach" (tiny) L_div sees the std as a constant (a NOTE below)
-            line 12   one next state per action      s^n ~ p(s' | s_t, a^n)          wm.rssm.imagine_step
-            line 14   keep the best candidate        n* = argmax_n v(s^n)             self.value, select_best, take
-                      "keep" (Algorithm 1): s_{t+1} = s^{n*};  "resample" (tiny, cfg.candidate_action, a
-                      NOTE below): s_{t+1} from a fresh action of pi_phi2(sg(s_t), u^{n*})
+            line 10   N_c prompts per state         u^n ~ pi_phi1(sg(s_t))        self.sample_prompts(.., n=N_c)
+            line 11   one action per prompt         a^n ~ pi_phi2(sg(s_t), u^n)   self.policy, sample_action
+            line 13   at t = 0 only: L_div (Eq. 3), L_cst (Eq. 4) of the N_c (mean, std, u), as sums
+            line 12   one next state per action     s^n ~ p(s' | s_t, a^n)        wm.rssm.imagine_step
+            line 14   keep the best candidate       n* = argmax_n v(s^n)           self.value, select_best, take
+                      "keep" (Algorithm 1): s_{t+1} = s^{n*}; "resample" (tiny): s_{t+1} from a fresh action
+                      of pi_phi2(sg(s_t), u^{n*})  (cfg.candidate_action, a NOTE below)
         then v, r^, c^ of the kept states s_0 .. s_H, and the kept prompts sg(u^{n*}).
-        Random numbers are drawn in this order at every step, all from `generator`: prompts, actions,
-        next states (and with "resample" the fresh action, then its next state). Line 14's choice passes
-        no gradient, so the N_c next states are drawn under torch.no_grad; with "keep" the kept candidate's
-        step is taken again with gradient on its drawn z (imagine_step(.., sample=z)): the same numbers
-        and gradients as a step with gradient on all N_c, with a backward pass over N rows, not N_c * N.
-        Use the helpers named above for the samples: the tests replace them. With the preference policy
-        off, N_c = 1 (the candidate axis is kept, of size 1), u is None and L_div = L_cst = 0.
+        Random numbers, all from `generator`, in this order at every step: prompts, actions, next states
+        (with "resample" then the fresh action and its next state). Line 14's choice passes no gradient, so the
+        N_c next states are drawn under no_grad; "keep" then takes the kept step again with gradient on its drawn
+        z (imagine_step(.., sample=z)): the same numbers and gradients, with a backward pass over N rows, not
+        N_c * N. Use the helpers named above for the samples: the tests replace them. With the preference
+        policy off, N_c = 1 (the candidate axis kept, of size 1), u is None and L_div = L_cst = 0.
 
         Returns a dict: feat [H+1, N, F] (s_0 = the start states), value [H+1, N], reward / cont [H, N],
-        u [H, N, D] (detached; None without prompts), div / cst [] (Eq. 3-4 as sums), first (mean / std /
-        u / u_units / probs of step 0, [N_c, N, ...]) and action_std [] (pi_phi2's mean std; detached).
+        u [H, N, D] (detached; None without prompts), div / cst [], first (mean / std / u / u_units / probs of
+        step 0, [N_c, N, ...]) and action_std [] (pi_phi2's mean std; detached).
         """
         # BEGIN ASSIGNMENT imagine
         H, N_c = self.cfg.horizon, self.n_c
@@ -462,7 +463,7 @@ class Focus(nn.Module):
                     # NOTE (not in the paper): with --div_std detach L_div moves the means only. Maximising
                     # KL[pi_n || sg(pi_k)] over std_n has no bounded optimum (once a selected dimension's std
                     # is above the other's, L_div pushes it further up), and with Eq. 3 as printed the std at
-                    # the real states stayed 2-4x the flat actor's (results/sweep.md).
+                    # the real states stayed well above the flat actor's (results/sweep.md).
                     div = diversity_loss(mean, std.detach() if self.cfg.div_std == "detach" else std, u)  # Eq. 3
                     cst = consistency_loss(mean, std, u)                                                  # Eq. 4
             stds.append(std.detach().mean())

@@ -36,11 +36,6 @@ HEAT_ANCHORS = torch.tensor([[255, 255, 255], [252, 187, 161], [251, 106, 74], [
 # Small helpers: numbers, text, saving
 # ----------------------------------------------------------------------------------------------
 
-def fmt_num(v):
-    """Compact number: 5000 -> '5k', 1.5e6 -> '1.5M', 0.25 -> '0.25', 0 -> '0'."""
-    return tick_labels([v])[0]
-
-
 def tick_labels(ticks):
     """Labels for a row of ticks, with one shared unit suffix (k, M, G) and just enough decimals
     to tell neighbours apart: [0, 5000, 10000] -> ['0', '5k', '10k'], [0.5, 1, 1.5] -> ['0.5', '1.0', '1.5']."""

@@ -390,10 +390,10 @@ class RunLog:
             self.write()
 
 
-def train(cfg, resume=False):
+def setup(cfg, resume):
+    """Algorithm 1 line 1: the run's generators, models and replay buffer, new or from DIR/checkpoint.pt; the
+    directory with config.json. -> (wm, agent, replay, counters, generators, unit names)."""
     import envs
-    from tqdm import tqdm
-    from planner import make_planner
     logdir, device = Path(cfg.logdir), torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     # NOTE (not in the paper): acting draws from a generator of its own, so that the learner's random numbers
@@ -409,6 +409,8 @@ def train(cfg, resume=False):
     except ValueError as e:      # e.g. --prior_logits names that are not control units of this task
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
+    finally:
+        probe.close()
     replay = Replay(cfg.replay_capacity)
     counters = {"env_steps": 0, "episodes": 0, "updates": 0, "updates_due": 0.0, "wall_s": 0.0,
                 "next_log": 0, "next_eval": cfg.eval_every}
@@ -424,7 +426,15 @@ def train(cfg, resume=False):
         print(f"resumed {logdir} at {counters['env_steps']} env frames, {counters['updates']} updates")
     logdir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, logdir / "config.json")
+    return wm, agent, replay, counters, generators, probe.unit_names
 
+
+def train(cfg, resume=False):
+    import envs
+    from tqdm import tqdm
+    from planner import make_planner
+    logdir, device = Path(cfg.logdir), torch.device(cfg.device)
+    wm, agent, replay, counters, generators, unit_names = setup(cfg, resume)
     # NOTE (not in the paper): the training env is seeded by (seed, episodes so far), so a resumed run
     # continues with fresh, reproducible episodes (a simulator state cannot be saved mid-episode).
     env = envs.make_env(cfg.task, seed=cfg.seed * 100_003 + counters["episodes"], **env_options(cfg))
@@ -506,7 +516,7 @@ def train(cfg, resume=False):
         runlog.write(final)
         checkpoint()
         runlog.file.close()
-        make_plots(logdir, probe.unit_names, trace)
+        make_plots(logdir, unit_names, trace)
         print(f"done: {counters['env_steps']} env frames, {counters['updates']} updates, "
               f"{time.time() - runlog.start_wall:.0f} s; eval return {final['eval_return_mean']:.1f}; outputs in {logdir}")
         return final

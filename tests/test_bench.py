@@ -1,10 +1,12 @@
-"""bench.py learn and sweep --collect_only: the results tables are computed from finished runs only;
-bench.py wmfit: its report and its refusal of a bad --set; the random baseline is reproducible;
-bench.py throughput: its FLOP count of an update; bench.py targets: the headline table from run logs;
-bench.py smcrank: the detour into the real env leaves the episode as it was, the recorded actions, values and
-rewards are SMC's, and its ranks give tied values their mean rank; bench.py noreward: returns all 0, and
-what L_div does to the mean then."""
+"""bench.py learn and sweep --collect_only: the results tables are computed from finished runs only; the
+random baseline is reproducible; bench.py throughput: its FLOP count of an update; bench.py sweep's flag sets
+parse and still run what their committed logs ran; bench.py targets: the headline table and the defaults' cells
+from run logs. diagnose.py (the parts that need no trained run; tests/test_train_bench.py has the rest): wmfit's
+report and its refusal of a bad --set; smcrank: the detour into the real env leaves the episode as it was, the
+recorded actions, values and rewards are SMC's, and its ranks give tied values their mean rank; noreward:
+returns all 0, and what L_div does to the mean then."""
 
+import dataclasses
 import json
 import math
 import statistics
@@ -14,6 +16,7 @@ import pytest
 
 import bench
 import config
+import diagnose
 
 
 def fake_run(root, name, evals, wall=600.0):
@@ -71,7 +74,7 @@ def test_sweep_table_final_auc_and_minutes_from_finished_runs(tmp_path, capsys):
 
 
 def test_world_model_report_measures_what_it_names():
-    """bench.py wmfit's report, on a world model whose reward head predicts a constant c and whose
+    """diagnose.py wmfit's report, on a world model whose reward head predicts a constant c and whose
     decoder predicts 0: each column must then be a number we can write down."""
     import torch
     from config import Config
@@ -89,7 +92,7 @@ def test_world_model_report_measures_what_it_names():
     with torch.no_grad():   # a decoder that predicts 0 for every dimension
         wm.decoder[-1].weight.zero_()
         wm.decoder[-1].bias.zero_()
-    rep = bench.world_model_report(wm, batch, torch.Generator().manual_seed(1))
+    rep = diagnose.world_model_report(wm, batch, torch.Generator().manual_seed(1))
     assert math.isclose(rep["reward_mae"], (reward - c).abs().mean().item(), rel_tol=1e-5)
     assert rep["pred_at_lowest"] == c and rep["pred_at_highest"] == c
     assert (rep["lowest"], rep["highest"]) == (0.0, 2.0)
@@ -103,7 +106,7 @@ def test_world_model_report_measures_what_it_names():
 
 def test_wmfit_refuses_a_bad_set(tmp_path):
     with pytest.raises(SystemExit, match="NAME=NUMBER"):
-        bench.main(["wmfit", str(tmp_path), "--set", "no_such_flag=1"])
+        diagnose.main(["wmfit", str(tmp_path), "--set", "no_such_flag=1"])
 
 
 def test_update_flop_count_sees_every_candidate():
@@ -157,18 +160,21 @@ def test_at_64_pins_the_current_defaults_a_set_does_not_name():
                 defaults.train_ratio, defaults.imag_starts, defaults.div_cst_retnorm), name
 
 
+def fake_log(logs, sub, task, name, seed, final, steps=50_000):
+    """A committed run log as bench.py targets reads it: logs/SUB/TASK-NAME-50k-sSEED.metrics.jsonl, two
+    evaluations, the last at `steps` frames with return `final`."""
+    d = logs / sub
+    d.mkdir(parents=True, exist_ok=True)
+    rows = [{"env_steps": 10_000, "wall_s": 60.0, "eval_return_mean": 1.0},
+            {"env_steps": steps, "wall_s": 600.0, "eval_return_mean": final}]
+    (d / f"{task}-{name}-50k-s{seed}.metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
 def test_targets_table_from_committed_logs(tmp_path, capsys):
     """bench.py targets: finals from logs/sweep and logs/alone, a 20-episode evaluation replacing the run's
     own final where there is one, unfinished runs left out, ratios with their delta-method standard error."""
     logs = tmp_path / "logs"
-
-    def log(sub, task, name, seed, final, steps=50_000):
-        d = logs / sub
-        d.mkdir(parents=True, exist_ok=True)
-        rows = [{"env_steps": 10_000, "wall_s": 60.0, "eval_return_mean": 1.0},
-                {"env_steps": steps, "wall_s": 600.0, "eval_return_mean": final}]
-        (d / f"{task}-{name}-50k-s{seed}.metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-
+    log = lambda *args, **kwargs: fake_log(logs, *args, **kwargs)
     for seed, final in enumerate([300.0, 400.0, 500.0]):
         log("sweep", "walker_stand", "flat_tr64", seed, final)
     log("sweep", "walker_stand", "focus_tr64", 0, 200.0)
@@ -199,7 +205,7 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     # bold where the flat variant reaches DreamerV3's published 50K return (369 walker_stand, 548 reacher_easy)
     assert row == "| flat, train_ratio 64, 128 starts | **400.0 +- 81.6 (3)** | not run | 70.0 (1) |"
     # a row with no run on any task is left out
-    assert not any(line.startswith("| FOCUS, train_ratio 32, 128 starts, --div_std unit |") for line in lines)
+    assert not any(line.startswith("| FOCUS, train_ratio 32, 128 starts, / S |") for line in lines)
     # --seeds: only those seeds' runs (seed 2 of focus_tr64 is unfinished and stays out)
     bench.main(["targets", "--logs", str(logs), "--tasks", "walker_stand", "--seeds", "0", "2"])
     lines = capsys.readouterr().out.strip().splitlines()
@@ -207,6 +213,48 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     assert summary["walker_stand/flat_tr64"] == {"mean": 400.0, "seeds": 2}
     assert summary["walker_stand/focus_tr64"] == {"mean": 200.0, "seeds": 1}
     assert "Seeds 0, 2 only." in lines[0]
+
+
+def test_targets_reports_the_defaults_cells_with_their_seeds(tmp_path, capsys):
+    """bench.py targets' JSON line: <task>/defaults and <task>/flat_defaults are the cells of FOCUS and its flat
+    variant at the defaults (the runs of FOCUS_DEFAULTS and FLAT_DEFAULTS), each its mean final return and the
+    seeds that made it: unfinished runs left out, 20-episode finals where there are some, --seeds obeyed, and
+    no key for a task without such runs."""
+    logs = tmp_path / "logs"
+    fake_log(logs, "sweep", "walker_stand", bench.FOCUS_DEFAULTS, 0, 500.0)
+    fake_log(logs, "alone", "walker_stand", bench.FOCUS_DEFAULTS, 2, 600.0)
+    fake_log(logs, "sweep", "walker_stand", bench.FOCUS_DEFAULTS, 1, 999.0, steps=30_000)   # unfinished: left out
+    fake_log(logs, "sweep", "walker_stand", bench.FLAT_DEFAULTS, 0, 400.0)
+    fake_log(logs, "sweep", "walker_stand", bench.FLAT_DEFAULTS, 1, 450.0)
+    fake_log(logs, "sweep", "walker_stand", "focus_tr64_retnorm_s64_collect_policy", 0, 10.0)   # not the defaults
+    fake_log(logs, "sweep", "reacher_easy", bench.FOCUS_DEFAULTS, 3, 10.0)
+    (logs / "reacher_eval20").mkdir()
+    (logs / "reacher_eval20" / f"reacher_easy-{bench.FOCUS_DEFAULTS}-s3.eval20.json").write_text(
+        json.dumps({"eval_return_mean": 700.0}))
+    bench.main(["targets", "--logs", str(logs)])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["walker_stand/defaults"] == {"mean": 550.0, "seeds": [0, 2]}
+    assert summary["walker_stand/flat_defaults"] == {"mean": 425.0, "seeds": [0, 1]}
+    assert summary["reacher_easy/defaults"] == {"mean": 700.0, "seeds": [3]}
+    assert "reacher_easy/flat_defaults" not in summary and "cartpole_balance/defaults" not in summary
+    assert summary[f"walker_stand/{bench.FOCUS_DEFAULTS}"] == {"mean": 550.0, "seeds": 2}   # the row's own cell
+    bench.main(["targets", "--logs", str(logs), "--tasks", "walker_stand", "--seeds", "2"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["walker_stand/defaults"] == {"mean": 600.0, "seeds": [2]}
+    assert "walker_stand/flat_defaults" not in summary
+
+
+def test_the_defaults_sets_run_the_defaults():
+    """<task>/defaults and <task>/flat_defaults name what they report only while FOCUS_DEFAULTS resolves to the
+    tiny defaults and FLAT_DEFAULTS to the flat variant at them; and each set a targets row or ratio reads is a
+    sweep set, so that `bench.py sweep --sets NAME` reruns it."""
+    resolve = lambda flags: dataclasses.asdict(config.parse_args(["--task", "walker_stand", *flags])[0])
+    assert resolve(bench.SWEEP_SETS[bench.FOCUS_DEFAULTS]) == resolve([])
+    # the flat sets run before the gate name it off as their logs ran; it weighs L_div, L_cst, which they have not
+    no_gate = lambda cfg: {k: v for k, v in cfg.items() if k != "div_cst_gate"}
+    assert no_gate(resolve(bench.SWEEP_SETS[bench.FLAT_DEFAULTS])) == no_gate(resolve(["--preference", "off"]))
+    read = {n for _, n in bench.TARGET_ROWS} | {n for _, top, bottom, _ in bench.TARGET_RATIOS for n in (top, bottom)}
+    assert {n.partition(":")[0] for n in read} <= set(bench.SWEEP_SETS)
 
 
 def test_targets_reads_the_same_checkpoints_acting_with_the_policy(tmp_path):
@@ -262,13 +310,18 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
     that sets the training budget or the objective changes, every set that relied on it must name the old
     value, or `bench.py sweep --sets NAME` stops reproducing the logs that results/ reports for NAME. For each
     committed 50K run config of a set that still exists, the set resolved today must give the logged value of
-    these fields (a field missing from an old log predates its flag, whose "off" value is the code of then).
+    these fields (a field missing from an old log predates its flag, whose "off" value is the code of then), and
+    each flag that was removed must be logged at the value whose code stayed (or not at all).
     "defaults" and "flat" are the two sets that follow the defaults by design; results/ names their commit."""
     before_the_flag = {"div_cst_retnorm": False, "div_std": "grad", "candidate_action": "keep", "collect": "planner",
-                       "div_cst_gate": False, "div_cst_gate_by": "spread"}
+                       "div_cst_gate": False}
     fields = ("train_ratio", "imag_starts", "div_cst_retnorm", "div_std", "candidate_action", "wm_lr", "actor_lr",
-              "critic_lr", "gamma", "horizon", "preference", "planner", "collect", "n_c", "div_cst_gate",
-              "div_cst_gate_by")
+              "critic_lr", "gamma", "horizon", "preference", "planner", "collect", "n_c", "div_cst_gate")
+    # the knobs that were measured and not taken, at the value whose code stayed: a set's logs ran that code
+    removed = {"action_clip_grad": "straight_through", "shared_noise": False, "div_cst_prompt_grad": "both",
+               "prompt_input_init": "torch", "div_cst_indicator": "st", "div_cst_gate_by": "spread", "repval_scale": 0.0,
+               "actor_baseline": False, "smc_temp": 1.0, "smc_retnorm": False, "smc_shared_noise": False,
+               "smc_resample": False}
     logs = Path(__file__).resolve().parent.parent / "results" / "run_logs"
     checked = 0
     for path in sorted([*(logs / "sweep").glob("*-50k-s*.config.json"), *(logs / "alone").glob("*-50k-s*.config.json")]):
@@ -280,9 +333,13 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
         for field in fields:
             want = logged.get(field, before_the_flag.get(field))
             assert want is not None, (path.name, field)
-            if field in ("n_c", "div_cst_retnorm", "div_cst_gate", "div_cst_gate_by") and cfg.preference == "off":
+            if field in ("n_c", "div_cst_retnorm", "div_cst_gate") and cfg.preference == "off":
                 continue                        # N_c is 1 and there are no L_div, L_cst with the flat actor
             assert getattr(cfg, field) == want, (path.name, field, getattr(cfg, field), want)
+        for field, kept in removed.items():
+            if field == "div_cst_gate_by" and not logged.get("div_cst_gate"):
+                continue                        # what would open a gate that is off
+            assert logged.get(field, kept) == kept, (path.name, field, logged[field])
         checked += 1
     assert checked >= 100, checked             # the logs are there: a wrong path must not pass
 
@@ -296,13 +353,13 @@ def test_smcrank_detour_restores_the_episode_bit_for_bit():
     env.reset()
     for _ in range(5):
         env.step(torch.full((env.action_dim,), 0.3))
-    snap = bench._snapshot(env)
+    snap = diagnose._snapshot(env)
     action = torch.linspace(-1, 1, env.action_dim)
     first = [env.step(action)[:2] for _ in range(3)]
-    bench._restore(env, snap)
+    diagnose._restore(env, snap)
     for _ in range(4):
         env.step(-action)                                   # the detour
-    bench._restore(env, snap)
+    diagnose._restore(env, snap)
     again = [env.step(action)[:2] for _ in range(3)]
     for (o1, r1), (o2, r2) in zip(first, again):
         assert torch.equal(o1, o2) and r1 == r2
@@ -320,12 +377,12 @@ def test_smcrank_detour_past_the_time_limit_is_undone():
     zero = torch.zeros(env.action_dim)
     for _ in range(496):                                   # 992 of the 1000 control steps
         env.step(zero)
-    snap = bench._snapshot(env)
+    snap = diagnose._snapshot(env)
     steps = 0
     while not env.step(zero)[2]:                           # the detour: to the limit
         steps += 1
     assert steps == 3 and env.dmc._reset_next_step
-    bench._restore(env, snap)
+    diagnose._restore(env, snap)
     outcomes = [env.step(zero) for _ in range(4)]          # no reset in between: the same episode ends
     assert [o[2] for o in outcomes] == [False, False, False, True]
     assert all(o[1] is not None for o in outcomes) and env._frames == 1000
@@ -342,9 +399,9 @@ def test_smcrank_records_every_particles_actions():
     cfg = config.Config(task="cartpole_balance", n_p=6, plan_horizon=3)   # the tiny preset, fewer particles
     env = envs.make_env(cfg.task)
     torch.manual_seed(0)
-    wm, agent, _ = build(cfg, env)
+    wm, agent = build(cfg, env)
     env.close()
-    recorder = bench._Recorder(planner.sample_action)
+    recorder = diagnose._Recorder(planner.sample_action)
     planner.sample_action = recorder
     try:
         state = wm.rssm.initial(1)
@@ -366,30 +423,30 @@ def test_smcrank_records_the_values_and_rewards_that_make_smcs_log_weights():
     cfg = config.Config(task="cartpole_balance", n_p=6, plan_horizon=3)
     env = envs.make_env(cfg.task)
     torch.manual_seed(0)
-    wm, agent, _ = build(cfg, env)
+    wm, agent = build(cfg, env)
     env.close()
-    agent.value, wm.reward.mean = values, rewards = bench._Recorder(agent.value), bench._Recorder(wm.reward.mean)
+    agent.value, wm.reward.mean = values, rewards = diagnose._Recorder(agent.value), diagnose._Recorder(wm.reward.mean)
     _, info = planner.SMCPlanner(wm, agent, cfg).act(wm.rssm.initial(1), torch.Generator().manual_seed(0))
     assert len(values.calls) == 4 and len(rewards.calls) == 3
     assert all(v.shape == (6,) for v in values.calls + rewards.calls)
     got = planner.smc_log_weights(torch.stack(rewards.calls), torch.stack(values.calls), cfg.gamma)
     torch.testing.assert_close(got, info["log_weights"], rtol=0, atol=1e-5)
     del agent.value, wm.reward.mean
-    assert not isinstance(agent.value, bench._Recorder)
+    assert not isinstance(agent.value, diagnose._Recorder)
 
 
 def test_smcrank_ranks_give_ties_their_mean_rank():
     """Spearman's correlation with ties: reward sums of 0/1 rewards tie often, and a tie broken by position
     would make up an order that is not there."""
     import torch
-    assert bench._ranks(torch.tensor([3.0, 1.0, 2.0])).tolist() == [2.0, 0.0, 1.0]
-    assert bench._ranks(torch.tensor([0.0, 2.0, 0.0, 1.0, 0.0])).tolist() == [1.0, 4.0, 1.0, 3.0, 1.0]
+    assert diagnose._ranks(torch.tensor([3.0, 1.0, 2.0])).tolist() == [2.0, 0.0, 1.0]
+    assert diagnose._ranks(torch.tensor([0.0, 2.0, 0.0, 1.0, 0.0])).tolist() == [1.0, 4.0, 1.0, 3.0, 1.0]
     x = torch.randn(50)
-    assert torch.equal(bench._ranks(x), x.argsort().argsort().float())   # no ties: the plain ranks
+    assert torch.equal(diagnose._ranks(x), x.argsort().argsort().float())   # no ties: the plain ranks
     ties = torch.tensor([0.0, 0.0, 1.0, 1.0])
-    rho = torch.corrcoef(torch.stack([bench._ranks(ties), bench._ranks(torch.tensor([0.0, 0.0, 1.0, 1.0]))]))[0, 1]
+    rho = torch.corrcoef(torch.stack([diagnose._ranks(ties), diagnose._ranks(torch.tensor([0.0, 0.0, 1.0, 1.0]))]))[0, 1]
     assert rho.item() == pytest.approx(1.0)
-    assert math.isnan(bench._median_defined([float("nan")])[0]) and bench._median_defined([float("nan"), 0.5]) == (0.5, 1)
+    assert math.isnan(diagnose._median_defined([float("nan")])[0]) and diagnose._median_defined([float("nan"), 0.5]) == (0.5, 1)
 
 
 def test_smcrank_compares_the_executed_action_with_all_particles():
@@ -398,23 +455,23 @@ def test_smcrank_compares_the_executed_action_with_all_particles():
     import torch
     actions = torch.tensor([[0.5, -1.0], [0.2, 0.3], [1.0, 1.0]])
     mean, std = torch.zeros(3, 2), torch.ones(3, 2)
-    d_abs, d_edge, d_z2 = bench.drawn_vs_particles(actions, mean, std, 2)
+    d_abs, d_edge, d_z2 = diagnose.drawn_vs_particles(actions, mean, std, 2)
     assert d_abs == pytest.approx(1.0 - (0.75 + 0.25 + 1.0) / 3)
     assert d_edge == pytest.approx(1.0 - (0.5 + 0.0 + 1.0) / 3)
     assert d_z2 == pytest.approx(1.0 - ((0.25 + 1.0) / 2 + (0.04 + 0.09) / 2 + 1.0) / 3)
     # a draw that ignores the actions is level in expectation: the mean over every index is exactly 0
     x = torch.randn(64, 6).clamp(-1, 1)
     m, s = torch.randn(64, 6), torch.rand(64, 6) + 0.1
-    per_index = torch.tensor([bench.drawn_vs_particles(x, m, s, i) for i in range(64)])
+    per_index = torch.tensor([diagnose.drawn_vs_particles(x, m, s, i) for i in range(64)])
     assert per_index.mean(0).abs().max().item() < 1e-5
 
 
 def test_noreward_runs_with_every_return_zero_and_sees_l_div_move_the_mean(capsys):
-    """bench.py noreward: on an untrained world model every imagined return is 0 (it asserts so), so what
+    """diagnose.py noreward: on an untrained world model every imagined return is 0 (it asserts so), so what
     moves pi_phi2 is L_div, L_cst and the entropy alone. Measured on finger_spin's sizes (results/sweep.md):
     with L_div, L_cst the |tanh mean| at the real states climbs towards the edge of the box; without them it
     stays where it started."""
-    bench.main(["noreward", "--task", "finger_spin", "--updates", "30", "--every", "30",
+    diagnose.main(["noreward", "--task", "finger_spin", "--updates", "30", "--every", "30",
                 "--sets", "focus_tr64_retnorm_s64", "focus_tr64_retnorm_s64_no_div_cst"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     focus, plain = out["sets"]["focus_tr64_retnorm_s64"], out["sets"]["focus_tr64_retnorm_s64_no_div_cst"]

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import config
 import train
 from config import PRESETS, Config, load_config, parse_prior_logits, save_config
 from train import parse_args
@@ -43,7 +44,7 @@ def test_defaults_are_tiny_preset():
     assert (cfg.imag_starts, cfg.div_cst_retnorm) == (64, True)
     # the tiny preset's rates and discount (NOTE in config.py), not DreamerV3's
     assert (cfg.wm_lr, cfg.actor_lr, cfg.critic_lr, cfg.gamma) == (1e-3, 3e-4, 3e-4, 0.99)
-    assert (cfg.div_cst_norm, cfg.smc_temp, cfg.smc_retnorm) == ("mean", 1.0, False)
+    assert cfg.div_cst_norm == "mean"
 
 
 def test_tiny_departs_from_line_14_and_eq_3_and_the_paper_preset_keeps_them():
@@ -61,12 +62,53 @@ def test_paper_preset():
     cfg, _ = parse_args(["--config", "paper"])
     expected = dict(steps=8_000_000, prefill=5_000, obs="pixels", train_ratio=256.0, batch_size=16,
                     batch_length=64, deter=512, hidden=512, stoch_groups=32, stoch_classes=32, mlp_layers=2,
-                    cnn_depth=32, imag_starts=0, replay_capacity=1_000_000, eval_every=100_000,
-                    eval_episodes=10, log_every=10_000, wm_lr=1e-4, actor_lr=3e-5, critic_lr=3e-5)
+                    cnn_depth=32, replay_capacity=1_000_000, eval_every=100_000,
+                    eval_episodes=10, log_every=10_000)
     assert {k: getattr(cfg, k) for k in expected} == expected
-    assert cfg.gamma == pytest.approx(1 - 1 / 333)                     # DreamerV3's discount
     assert set(PRESETS["paper"]) <= {f.name for f in dataclasses.fields(Config)}
     assert cfg.n_c == Config().n_c  # fields the preset does not name keep the defaults
+
+
+def test_paper_preset_is_the_letter_of_the_paper_and_dreamerv3():
+    """Every field of the paper preset that the paper (or DreamerV3, where the paper defers to it) gives a
+    value for has that value."""
+    cfg, _ = parse_args(["--config", "paper"])
+    expected = {
+        "candidate_action": "keep",    # Algorithm 1 line 14: s_{t+1} is the chosen candidate's next state
+        "div_std": "grad",             # Eq. 3: the KL's std is differentiated like its mean
+        "div_cst_norm": "sum",         # Eq. 3-4: sums over dims and (n, k) pairs
+        "div_cst_retnorm": False,      # Eq. 5: L_div + L_cst - V^lambda, L_div and L_cst not divided by S
+        "div_cst_gate": False,         # Eq. 5: L_div, L_cst always on, no gate
+        "div_scale": 1.0,              # Eq. 5: L_div weighs 1
+        "cst_scale": 1.0,              # Eq. 5: L_cst weighs 1
+        "collect": "planner",          # Algorithm 1 line 18: SMC planning acts in the environment
+        "imag_starts": 0,              # Algorithm 1 line 8: o_1 ~ B, so every replayed state may start imagination
+        "planner": "smc",              # Section 3.4, Algorithm 1 lines 20-32, Eq. 6
+        "smc_loglik": False,           # Section 4.5: no policy log-likelihood in the SMC weights
+        "preference": "on",            # Eq. 2: the hierarchical policy pi_phi1, pi_phi2
+        "prompt_sampler": "bernoulli", # Eq. 2: u ~ d independent Bernoulli distributions
+        "wm_lr": 1e-4,                 # DreamerV3: world-model learning rate
+        "wm_eps": 1e-8,                # DreamerV3: world-model Adam epsilon
+        "wm_clip": 1000.0,             # DreamerV3: world-model gradient-norm clip
+        "actor_lr": 3e-5,              # DreamerV3: actor learning rate
+        "critic_lr": 3e-5,             # DreamerV3: critic learning rate
+        "ac_eps": 1e-5,                # DreamerV3: actor and critic Adam epsilon
+        "ac_clip": 100.0,              # DreamerV3: actor and critic gradient-norm clip
+        "gamma": 1 - 1 / 333,          # DreamerV3: horizon 333
+        "lam": 0.95,                   # DreamerV3: lambda of the lambda-returns
+        "eta": 3e-4,                   # DreamerV3: entropy scale (Eq. 5's eta)
+        "free_nats": 1.0,              # DreamerV3: free bits
+        "pred_scale": 1.0,             # DreamerV3: beta_pred
+        "dyn_scale": 0.5,              # DreamerV3: beta_dyn
+        "rep_scale": 0.1,              # DreamerV3: beta_rep
+        "unimix": 0.01,                # DreamerV3: 1% uniform mixture on the categoricals
+        "slow_critic_rate": 0.02,      # DreamerV3: slow critic EMA decay 0.98
+        "slow_critic_scale": 1.0,      # DreamerV3: slow critic regulariser weight
+        "retnorm_decay": 0.99,         # DreamerV3: return percentile EMA decay
+        "action_repeat": 2,            # DreamerV3: DMC action repeat
+        "train_ratio": 256.0,          # DreamerV3: 512 replayed steps per policy step = 256 per frame at repeat 2
+    }
+    assert {k: getattr(cfg, k) for k in expected} == expected
 
 
 def test_flag_overrides_preset_in_any_order():
@@ -80,8 +122,8 @@ def test_flag_overrides_preset_in_any_order():
 @pytest.mark.parametrize("text,value", [("true", True), ("True", True), ("1", True), ("yes", True), ("YES", True),
                                         ("false", False), ("FALSE", False), ("0", False), ("no", False)])
 def test_bool_flags(text, value):
-    cfg, _ = parse_args(["--smc_loglik", text, "--smc_resample", text])
-    assert cfg.smc_loglik is value and cfg.smc_resample is value
+    cfg, _ = parse_args(["--smc_loglik", text, "--div_cst_gate", text])   # defaults False and True
+    assert cfg.smc_loglik is value and cfg.div_cst_gate is value
 
 
 def test_bad_bool_exits_2(capsys):
@@ -92,10 +134,8 @@ def test_bad_bool_exits_2(capsys):
 def test_every_field_is_a_flag(tmp_path):
     """Give every Config field a non-default value on the command line; each must land in the Config."""
     strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
-                   preference="off", prompt="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
-                   div_cst_norm="sum", candidate_action="keep", div_std="unit", div_cst_prompt_grad="none",
-                   prompt_input_init="zero", div_cst_indicator="constant", action_clip_grad="clip",
-                   collect="planner", div_cst_gate_by="reward")
+                   preference="off", prompt_sampler="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
+                   div_cst_norm="sum", candidate_action="keep", div_std="grad", collect="planner")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:
@@ -105,7 +145,7 @@ def test_every_field_is_a_flag(tmp_path):
             v = 1 if f.name == "n_c" else f.default + 1  # preference=off requires n_c=1
             argv += [f"--{f.name}", str(v)]
         elif f.type is float:
-            v = f.default / 2 if f.default else 0.5     # a default of 0 (repval_scale) halves to itself
+            v = f.default / 2
             argv += [f"--{f.name}", repr(v)]
         else:
             v = strings[f.name]
@@ -129,6 +169,24 @@ def test_help_lists_every_field(capsys):
         assert f.metadata["help"], f"field {f.name} has no help string"
 
 
+REMOVED_FLAGS = ("action_clip_grad", "shared_noise", "div_cst_prompt_grad", "prompt_input_init", "div_cst_indicator",
+                 "div_cst_gate_by", "repval_scale", "actor_baseline", "smc_temp", "smc_retnorm", "smc_shared_noise",
+                 "smc_resample")
+
+
+def test_help_mentions_no_removed_flag(capsys):
+    """`python train.py --help` names none of the removed experiment flags, nor the old --prompt or div_std unit."""
+    with pytest.raises(SystemExit) as e:
+        parse_args(["--help"])
+    assert e.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())                 # argparse wraps lines: undo it
+    assert "--prompt_sampler" in out and "--div_std" in out        # the help was captured
+    for name in REMOVED_FLAGS:
+        assert name not in out, name
+    assert not re.search(r"--prompt(?!_sampler)\b", out)            # renamed to --prompt_sampler
+    assert "| unit" not in out and "unit (std 1" not in out        # div_std's removed value
+
+
 # ---- errors ---------------------------------------------------------------------------------
 
 def test_unknown_flag_exits_2(capsys):
@@ -143,7 +201,8 @@ def test_unknown_flag_exits_2(capsys):
     (["--lam", "-0.1"], "--lam"),
     (["--topk_frac", "0"], "--topk_frac"),
     (["--planner", "foo"], "--planner"),
-    (["--prompt", "x"], "--prompt"),
+    (["--prompt_sampler", "x"], "--prompt_sampler"),
+    (["--div_std", "unit"], "--div_std"),
     (["--obs", "rgb"], "--obs"),
     (["--device", "gpu"], "--device"),
     (["--horizon", "0"], "--horizon"),
@@ -161,6 +220,14 @@ def test_bad_value_exits_2_naming_the_field(argv, needle, capsys):
     err = parse_exit(argv, capsys)
     assert needle in err
     assert argv[1] in err  # the offending value is echoed
+
+
+@pytest.mark.parametrize("argv", [["--prompt", "gumbel_topk"], ["--shared_noise", "true"], ["--smc_temp", "2"]])
+def test_a_renamed_or_removed_flag_is_an_error_not_a_prefix(argv, capsys):
+    """`--prompt` was renamed `--prompt_sampler`, the others were removed: argparse must not expand a prefix or
+    accept them silently, but exit 2 naming the flag."""
+    err = parse_exit(argv, capsys)
+    assert "unrecognized arguments" in err and argv[0] in err
 
 
 def test_all_problems_reported_at_once(capsys):
@@ -181,8 +248,10 @@ def test_cuda_without_cuda_exits_2(capsys):
 
 def test_validate_raises_value_error():
     with pytest.raises(ValueError, match="--gamma"):
-        train.validate(Config(gamma=0.0))
-    train.validate(Config())  # the defaults are valid
+        config.validate(Config(gamma=0.0), check_task=train.task_error)
+    with pytest.raises(ValueError, match="humanoid_wlak"):
+        config.validate(Config(task="humanoid_wlak"), check_task=train.task_error)
+    config.validate(Config(), check_task=train.task_error)  # the defaults are valid
 
 
 def test_parse_prior_logits():

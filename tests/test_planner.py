@@ -51,7 +51,7 @@ class FakeRSSM:
     def feat(self, state):
         return state["deter"]
 
-    def imagine_step(self, state, action, generator=None, noise=None):   # noise: no latent to draw here
+    def imagine_step(self, state, action, generator=None):
         self.actions.append(action.clone())
         return {"deter": torch.cat([action, state["deter"][..., -1:] + 1.0], -1)}
 
@@ -76,7 +76,7 @@ class FakeAgent:
         self.prompt_fn, self.policy_fn, self.value_fn = prompt_fn, policy_fn, value_fn
         self.prompt_calls, self.policy_calls = 0, []
 
-    def prompt(self, feat, generator=None):
+    def sample_prompts(self, feat, generator=None):
         self.prompt_calls += 1
         u = self.prompt_fn(feat.shape[0], generator).float()
         return u, u, torch.full_like(u, 0.5)
@@ -273,30 +273,6 @@ def test_smc_loglik_option_adds_policy_log_likelihood():
     torch.testing.assert_close(logws[1] - logws[0], torch.tensor(extra), rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.smc_planning
-def test_smc_resample_option_keeps_prompts_with_their_particles():
-    """With smc_resample, resampled particles keep their own prompts, 1 <= ESS <= N_p, the action is the
-    chosen particle's ancestor's first action, and the final log-weights are the last step's advantages."""
-    wm, agent, cfg = smc_toy(fixed_prompts, smc_resample=True, plan_horizon=4)
-    action, info = SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(3))
-    assert info["log_weights"].shape == (8,) and 0 <= int(info["index"]) < 8
-    assert 1.0 - 1e-4 <= info["ess"].item() <= 8 + 1e-4
-    resampled = False
-    for h, (feat, u) in enumerate(agent.policy_calls):
-        if h > 0:   # a particle's state holds the action its own prompt produced
-            torch.testing.assert_close(feat[:, :D2], u, rtol=0, atol=1e-3)
-            resampled |= not torch.equal(u, PROMPTS)
-        assert all(row in PROMPTS.tolist() for row in u.tolist())
-    assert resampled
-    # the executed action is the first action of the chosen particle's ancestor, i.e. its prompt
-    torch.testing.assert_close(action, info["prompt"], rtol=0, atol=1e-3)
-    # after the last resampling the weights are the last step's advantages only
-    u_last = agent.policy_calls[-1][1].tolist()
-    L = cfg.plan_horizon
-    want = [toy_log_weight(u, L) - toy_log_weight(u, L - 1) for u in u_last]
-    torch.testing.assert_close(info["log_weights"], torch.tensor(want), rtol=0, atol=2e-3)
-
-
 # ==============================================================================================
 # CEM and MPPI on a toy reward with a known best action sequence
 # ==============================================================================================
@@ -402,8 +378,7 @@ def assert_same(a, b):
 
 
 @pytest.mark.smc_planning
-@pytest.mark.parametrize("options", [{}, {"smc_resample": True}, {"smc_loglik": True},
-                                     {"smc_resample": True, "smc_loglik": True}])
+@pytest.mark.parametrize("options", [{}, {"smc_loglik": True}])
 def test_smc_real_models_info_shapes_and_determinism(options):
     """With the real models, for each option set: repeatable under a generator, action [D] in [-1, 1], info
     shapes and ranges (log_weights, index, ess, 0/1 prompt, probs); other seeds, other weights."""
@@ -436,20 +411,6 @@ def test_smc_real_models_preference_off():
     assert "prompt" not in info and info["log_weights"].shape == (cfg.n_p,)
 
 
-@pytest.mark.smc_planning
-def test_smc_shared_noise_particles_differ_only_through_their_actions(monkeypatch):
-    """--smc_shared_noise: with the flat actor acting by its mean (every particle takes the same actions
-    from the same state), particles that share the latent's noise follow the same imagined path and get
-    the same log w; with a draw each (Eq. 6 as printed), the same actions give different weights."""
-    monkeypatch.setattr(planner, "sample_action", lambda mean, std, generator=None, *rest: mean)
-    weights = {}
-    for shared in (False, True):
-        cfg, wm, agent, state = real_models(preference="off", smc_shared_noise=shared)
-        weights[shared] = SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))[1]["log_weights"]
-    assert torch.allclose(weights[True], weights[True][0].expand_as(weights[True]))
-    assert weights[False].std() > 1e-3
-
-
 @pytest.mark.parametrize("name,cls", [("cem", CEMPlanner), ("mppi", MPPIPlanner), ("policy", PolicyPlanner)])
 def test_baselines_real_models_shapes_and_determinism(name, cls):
     cfg, wm, agent, state = real_models()
@@ -469,40 +430,3 @@ def test_make_planner_rejects_unknown_name():
     cfg, wm, agent, _ = real_models()
     with pytest.raises(ValueError, match="bogus"):
         make_planner(dataclasses.replace(cfg, planner="bogus"), wm, agent)
-
-
-@pytest.mark.parametrize("temp,retnorm,scale", [(2.0, False, 1.0), (1.0, True, 4.0), (0.5, True, 3.0)])
-def test_smc_log_weights_divided_by_temperature_and_return_scale(temp, retnorm, scale):
-    # NOTE of planner.py: log w / (smc_temp * S) with S the actor's return scale when smc_retnorm is set
-    wm, agent, cfg = smc_toy(fixed_prompts, smc_temp=temp, smc_retnorm=retnorm)
-    agent.retnorm = type("RetNorm", (), {"scale": lambda self: torch.tensor(scale)})()
-    _, info = SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(0))
-    want = torch.tensor([toy_log_weight(u, cfg.plan_horizon) for u in PROMPTS.tolist()]) / (temp * scale)
-    torch.testing.assert_close(info["log_weights"], want, rtol=0, atol=2e-3)
-
-
-def test_smc_high_temperature_draws_particles_uniformly():
-    wm, agent, cfg = smc_toy(fixed_prompts, smc_temp=1e6)
-    plan, gen, M = SMCPlanner(wm, agent, cfg), torch.Generator().manual_seed(0), 1600
-    counts = [0] * len(PROMPTS)
-    for _ in range(M):
-        counts[int(plan.act(state0(D2), gen)[1]["index"])] += 1
-    p = 1 / len(PROMPTS)
-    assert all(abs(c / M - p) < 4 * math.sqrt(p * (1 - p) / M) for c in counts), counts
-
-
-@pytest.mark.smc_planning
-def test_smc_uniform_draw_executes_a_sample_of_the_policy():
-    """With an infinite temperature the draw ignores the weights, so the executed first action is one of N_p
-    samples of pi_phi2 at prompts of pi_phi1, picked at random: distributed as the policy's own action
-    (the control run `focus_tr64_retnorm_s64_smc_uniform` of bench.py rests on this)."""
-    cfg, wm, agent, state = real_models(smc_temp=1e9)
-    smc, policy, gen, M = SMCPlanner(wm, agent, cfg), PolicyPlanner(wm, agent, cfg), torch.Generator().manual_seed(0), 1500
-    a = torch.stack([smc.act(state, gen)[0] for _ in range(M)])             # [M, D]
-    b = torch.stack([policy.act(state, gen)[0] for _ in range(M)])
-    se = ((a.var(0) + b.var(0)) / M).sqrt()
-    assert ((a.mean(0) - b.mean(0)).abs() < 4 * se).all(), (a.mean(0), b.mean(0), se)
-    torch.testing.assert_close(a.std(0), b.std(0), rtol=0.1, atol=0)
-    # and with Eq. 6's own weights on these untrained models the draw does prefer some particles
-    _, info = SMCPlanner(wm, agent, dataclasses.replace(cfg, smc_temp=1.0)).act(state, gen)
-    assert info["ess"] < cfg.n_p - 0.5

@@ -32,7 +32,7 @@ def check_image(img, h=None, w=None):
 def test_tick_labels_are_compact_and_distinct():
     assert plots.tick_labels([0, 5000, 10000]) == ["0", "5k", "10k"]
     assert plots.tick_labels([0.0, 0.5, 1.0]) == ["0", "0.5", "1.0"]
-    assert plots.fmt_num(1.5e6) == "1.5M" and plots.fmt_num(0.25) == "0.25"
+    assert plots.tick_labels([1.5e6]) == ["1.5M"] and plots.tick_labels([0.25]) == ["0.25"]   # a lone number
     ticks = plots.nice_ticks(999.0, 1001.0)
     assert len(set(plots.tick_labels(ticks))) == len(ticks) >= 3
 

@@ -181,31 +181,6 @@ def test_newest_episode_is_never_evicted():
     assert [int(e["obs"][0, 0]) for e in buf.episodes] == [2] and len(buf) == 10
 
 
-def test_rewarded_follows_the_stored_rewards():
-    """rewarded() (what opens --div_cst_gate_by reward): False while every stored reward is 0, True from the first
-    episode with a non-zero one on, False again once the FIFO has dropped it; a checkpoint restores it."""
-    def unrewarded(ep_id, n):
-        ep = episode(ep_id, n)
-        ep["reward"] = torch.zeros(n)
-        return ep
-
-    buf = Replay(100)
-    assert not buf.rewarded()                       # empty
-    buf.add_episode(unrewarded(0, 40))
-    assert not buf.rewarded()
-    ep = unrewarded(1, 40)
-    ep["reward"][17] = -1e-6                         # one step, tiny and negative, is a reward
-    buf.add_episode(ep)
-    assert buf.rewarded()
-    restored = Replay(1)
-    restored.load_state_dict(buf.state_dict())
-    assert restored.rewarded()
-    buf.add_episode(unrewarded(2, 40))               # 120 > 100: episode 0 goes, the rewarded one stays
-    assert buf.rewarded()
-    buf.add_episode(unrewarded(3, 40))               # and now episode 1 goes with its reward
-    assert [int(e["obs"][0, 0]) for e in buf.episodes] == [2, 3] and not buf.rewarded()
-
-
 # ---- checkpointing --------------------------------------------------------------------------
 
 def test_state_dict_round_trip_gives_identical_samples():

@@ -156,47 +156,24 @@ def test_collecting_with_the_policy_trains_as_without_planning_and_evaluates_wit
     assert evals("collect")[-1] != evals("policy")[-1]
 
 
-def test_a_checkpoint_without_the_acting_generator_loads_one_without_another_does_not(finished_run, tmp_path):
-    """Checkpoints written before acting had a generator of its own lack "act" only: they resume with a fresh
-    acting stream. A checkpoint that lacks another generator is broken and refused."""
+def test_a_checkpoint_without_one_of_its_generators_is_refused(finished_run, tmp_path):
+    """A checkpoint holds the state of every random-number generator of the run (replay, learner, acting):
+    one that lacks any of them cannot continue the run as it was and is refused with a clear error."""
     import envs
     cfg = load_config(finished_run / "config.json")
     env = envs.make_env(cfg.task, seed=0, **train.env_options(cfg))
-    wm, agent, _ = train.build(cfg, env)
+    wm, agent = train.build(cfg, env)
     env.close()
     ckpt = torch.load(finished_run / "checkpoint.pt", weights_only=False)
-    gens = lambda: {"cpu": torch.Generator(), "model": torch.Generator(), "act": torch.Generator().manual_seed(3)}
-    for missing, loads in (("act", True), ("model", False)):
+    assert sorted(ckpt["generators"]) == ["act", "cpu", "model"]
+    gens = {"cpu": torch.Generator(), "model": torch.Generator(), "act": torch.Generator()}
+    train.load_checkpoint(finished_run / "checkpoint.pt", wm, agent, Replay(cfg.replay_capacity), gens)
+    assert all(torch.equal(gens[k].get_state(), ckpt["generators"][k]) for k in gens)
+    for missing in ("act", "model"):
         bad = dict(ckpt, generators={k: v for k, v in ckpt["generators"].items() if k != missing})
         torch.save(bad, tmp_path / f"{missing}.pt")
-        g = gens()
-        if loads:
-            train.load_checkpoint(tmp_path / f"{missing}.pt", wm, agent, Replay(cfg.replay_capacity), g)
-            assert torch.equal(g["model"].get_state(), ckpt["generators"]["model"])
-            assert torch.equal(g["act"].get_state(), torch.Generator().manual_seed(3).get_state())
-        else:
-            with pytest.raises(RuntimeError, match="cannot be loaded"):
-                train.load_checkpoint(tmp_path / f"{missing}.pt", wm, agent, Replay(cfg.replay_capacity), g)
-
-
-def test_an_update_opens_the_reward_gate_from_the_replay(finished_run):
-    """train.update tells the agent whether the replay holds a non-zero reward (--div_cst_gate_by reward): a
-    replay of unrewarded episodes keeps L_div and L_cst shut, one rewarded step anywhere in it opens them."""
-    import dataclasses
-    import envs
-    cfg = dataclasses.replace(load_config(finished_run / "config.json"), div_cst_gate=True, div_cst_gate_by="reward")
-    env = envs.make_env(cfg.task, seed=0, **train.env_options(cfg))
-    wm, agent, _ = train.build(cfg, env)
-    env.close()
-    n = 2 * cfg.batch_length
-    ep = dict(obs=torch.randn(n, *env.obs_shape), action=torch.rand(n, env.action_dim) * 2 - 1, reward=torch.zeros(n),
-              is_first=torch.arange(n) == 0, cont=torch.ones(n))
-    replay = Replay(cfg.replay_capacity)
-    replay.add_episode(ep)
-    gens = lambda: {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator().manual_seed(1)}
-    assert train.update(cfg, wm, agent, replay, gens(), "cpu")["div_cst_gate"] == 0.0
-    replay.add_episode(dict(ep, reward=torch.zeros(n).index_fill(0, torch.tensor([n - 1]), 1.0)))
-    assert train.update(cfg, wm, agent, replay, gens(), "cpu")["div_cst_gate"] == 1.0
+        with pytest.raises(RuntimeError, match="cannot be loaded"):
+            train.load_checkpoint(tmp_path / f"{missing}.pt", wm, agent, Replay(cfg.replay_capacity), dict(gens))
 
 
 def test_planner_stats_is_the_median_effective_sample_size_of_the_episode():
@@ -309,7 +286,7 @@ def test_sigint_or_sigterm_leaves_a_loadable_checkpoint(tmp_path, signum):
     cfg = load_config(d / "config.json")
     import envs
     env = envs.make_env(cfg.task, **train.env_options(cfg))
-    wm, agent, _ = train.build(cfg, env)
+    wm, agent = train.build(cfg, env)
     replay = Replay(cfg.replay_capacity)
     counters = train.load_checkpoint(d / "checkpoint.pt", wm, agent, replay,
                                      {"cpu": torch.Generator(), "model": torch.Generator()})
@@ -345,9 +322,11 @@ def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path, monkeypatch, c
 @pytest.mark.parametrize("flags", [
     ["--collect", "planner"], ["--collect", "planner", "--planner", "cem"], ["--collect", "planner", "--planner", "mppi"],
     ["--planner", "policy"], ["--preference", "off"],
-    ["--div_scale", "0", "--cst_scale", "0"], ["--prompt", "gumbel_topk", "--topk_frac", "0.1"],
-    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--collect", "planner", "--smc_resample", "true", "--smc_loglik", "true"],
-    ["--candidate_action", "resample", "--shared_noise", "true"],
+    ["--div_scale", "0", "--cst_scale", "0"], ["--prompt_sampler", "gumbel_topk", "--topk_frac", "0.1"],
+    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--collect", "planner", "--smc_loglik", "true"],
+    # Algorithm 1 line 14 and Eq. 3-5 as printed (the paper preset's choices at the small sizes)
+    ["--candidate_action", "keep", "--div_std", "grad", "--div_cst_norm", "sum", "--div_cst_retnorm", "false",
+     "--div_cst_gate", "false"],
 ], ids=lambda f: " ".join(f))
 def test_each_ablation_flag_runs(tmp_path, flags):
     d = run(tmp_path, "--steps", "200", "--prefill", "100", "--eval_every", "100000", *flags)

@@ -1,37 +1,39 @@
-"""bench.py's diagnostics on a finished training run (acfit, planeval, smcrank, probe).
+"""diagnose.py's diagnostics on a finished training run (acfit, planeval, smcrank, probe).
 
-They share test_train.py's small end-to-end run (its `finished_run` fixture and SMALL flags).
+They share test_train.py's small end-to-end run (its `finished_run` fixture).
 """
 import json
+import math
+import shutil
 
 import pytest
 import torch
 
+import diagnose
 import train
-from test_train import SMALL, finished_run, metrics, run  # noqa: F401  (finished_run is a fixture)
+from test_train import finished_run  # noqa: F401  (a fixture)
 
 
 @pytest.mark.end_to_end
 def test_acfit_trains_fresh_learners_on_the_runs_frozen_world_model(finished_run, capsys):
-    """bench.py acfit: a fresh actor-critic learns in imagination on a trained run's world model and
+    """diagnose.py acfit: a fresh actor-critic learns in imagination on a trained run's world model and
     replay and never changes that world model; the same seed gives the same learner; the command
     evaluates each learner with the policy and with SMC and reports prompts only where there are any."""
-    import bench
     import envs
-    cfg, wm, _, replay = bench.load_run(finished_run)
+    cfg, wm, _, replay = diagnose.load_run(finished_run)
     before = {k: v.clone() for k, v in wm.state_dict().items()}
     env = envs.make_env(cfg.task)
-    agent, history = bench.fit_actor_critic(cfg, wm, replay, env, 3, seed=0)
-    _, history_again = bench.fit_actor_critic(cfg, wm, replay, env, 3, seed=0)
+    agent, history = diagnose.fit_actor_critic(cfg, wm, replay, env, 3, seed=0)
+    _, history_again = diagnose.fit_actor_critic(cfg, wm, replay, env, 3, seed=0)
     torch.manual_seed(0)
-    _, untrained, _ = train.build(cfg, env)   # the initialisation fit_actor_critic starts from
+    _, untrained = train.build(cfg, env)   # the initialisation fit_actor_critic starts from
     env.close()
     assert all(torch.equal(before[k], v) for k, v in wm.state_dict().items()), "the world model moved"
     assert [h["actor_loss"] for h in history] == [h["actor_loss"] for h in history_again]
-    assert any(not torch.equal(p, q) for p, q in zip(agent.actor.parameters(), untrained.actor.parameters()))
+    assert any(not torch.equal(p, q) for p, q in zip(agent.interaction.parameters(), untrained.interaction.parameters()))
     assert any(not torch.equal(p, q) for p, q in zip(agent.critic.parameters(), untrained.critic.parameters()))
 
-    bench.main(["acfit", str(finished_run), "--sets", "flat", "defaults", "--seeds", "0", "--updates", "2",
+    diagnose.main(["acfit", str(finished_run), "--sets", "flat", "defaults", "--seeds", "0", "--updates", "2",
                 "--episodes", "1", "--extra", "--n_c 2"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     flat, focus = out["rows"]
@@ -44,17 +46,15 @@ def test_acfit_trains_fresh_learners_on_the_runs_frozen_world_model(finished_run
 
 @pytest.mark.end_to_end
 def test_planeval_gives_what_train_eval_gives_and_leaves_the_run_alone(finished_run, tmp_path, capsys):
-    """bench.py planeval: each cell is the number `train.py --eval DIR --planner P` prints for the same
+    """diagnose.py planeval: each cell is the number `train.py --eval DIR --planner P` prints for the same
     checkpoint (the same episodes and seed), its JSON file holds that evaluation's returns, and nothing in
     the run's folder is written."""
-    import shutil
-    import bench
     copy = tmp_path / "copy"                       # train.py --eval writes plots and eval.json: into a copy
     shutil.copytree(finished_run, copy)
     files = lambda d: {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in d.rglob("*")}
     before = files(finished_run)
     short = ["--eval_episodes", "1", "--episode_frames", "100"]
-    bench.main(["planeval", str(finished_run), "--planners", "smc", "policy", "--episodes", "1",
+    diagnose.main(["planeval", str(finished_run), "--planners", "smc", "policy", "--episodes", "1",
                 "--extra", "--episode_frames 100", "--out", str(tmp_path / "out"), "--tag=-short"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert files(finished_run) == before
@@ -67,13 +67,11 @@ def test_planeval_gives_what_train_eval_gives_and_leaves_the_run_alone(finished_
 
 @pytest.mark.end_to_end
 def test_smcrank_acts_the_episode_train_eval_acts(finished_run, tmp_path, capsys):
-    """bench.py smcrank: its detours into the real env leave the episode as `train.py --eval` acts it
+    """diagnose.py smcrank: its detours into the real env leave the episode as `train.py --eval` acts it
     (the same return to the last bit), and it reports a rank correlation and gains for every state it used."""
-    import shutil
-    import bench
     copy = tmp_path / "copy"
     shutil.copytree(finished_run, copy)
-    bench.main(["smcrank", str(finished_run), "--states", "5", "--every", "3", "--extra", "--episode_frames 100"])
+    diagnose.main(["smcrank", str(finished_run), "--states", "5", "--every", "3", "--extra", "--episode_frames 100"])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"][str(finished_run)]
     expected = train.main(["--eval", str(copy), "--eval_episodes", "1", "--episode_frames", "100"])
     assert row["episode_return"] == expected["eval_returns"][0]
@@ -82,35 +80,34 @@ def test_smcrank_acts_the_episode_train_eval_acts(finished_run, tmp_path, capsys
 
 
 @pytest.mark.end_to_end
-def test_probe_reports_which_terms_pull_on_the_prompts(finished_run, tmp_path, capsys):
-    """bench.py probe on a trained FOCUS run: each actor-loss term's gradient on pi_phi1's logits. With
-    Section 3.3's gradient paths (the run's default, --div_cst_prompt_grad both) L_div and L_cst pull on the
-    prompts; the same checkpoint read with --div_cst_prompt_grad none gives them exactly no pull, and
-    the return's pull is the same number both times."""
-    import shutil
-    import bench
-    other = tmp_path / "none"
+def test_probe_reports_which_terms_pull_on_the_std_and_the_prompts(finished_run, tmp_path, capsys):
+    """diagnose.py probe on a trained FOCUS run: each actor-loss term's gradient on pi_phi2's std and on pi_phi1's
+    logits at the real states. L_div and L_cst pull on the prompts; the same checkpoint read with their weights at 0
+    (--div_scale 0 --cst_scale 0 in its config) gives them exactly no pull, and the return's pull is the same
+    number both times (the same rollout: the weights enter the loss only)."""
+    other = tmp_path / "no_div_cst"
     shutil.copytree(finished_run, other)
     cfg = json.loads((other / "config.json").read_text())
-    assert cfg["div_cst_prompt_grad"] == "both"
-    cfg["div_cst_prompt_grad"] = "none"
+    assert cfg["div_scale"] == cfg["cst_scale"] == 1.0
+    cfg["div_scale"] = cfg["cst_scale"] = 0.0
     (other / "config.json").write_text(json.dumps(cfg))
-    bench.main(["probe", str(finished_run), str(other)])
+    diagnose.main(["probe", str(finished_run), str(other)])
     text = capsys.readouterr().out
     assert "mean d loss / d logit of pi_phi1" in text
     out = json.loads(text.strip().splitlines()[-1])
     both, none = out[str(finished_run)], out[str(other)]
     assert both["grad_logit_L_div"] != 0 and both["grad_logit_L_cst"] != 0
     assert none["grad_logit_L_div"] == 0 and none["grad_logit_L_cst"] == 0
+    assert none["grad_std0_L_div"] == 0 and none["grad_std0_L_cst"] == 0
     assert both["grad_logit_return"] == pytest.approx(none["grad_logit_return"], rel=1e-5)
-    # the same rollout both times: "none" runs the policy twice at step 0, which is still one step
+    assert both["grad_std0_return"] == pytest.approx(none["grad_std0_return"], rel=1e-5) and both["grad_std0_return"] != 0
+    # one std per imagination step: the policy is called once a step
     assert both["std_by_step"] == none["std_by_step"] and len(both["std_by_step"]) == cfg["horizon"]
     assert both["p_select_by_step"] == none["p_select_by_step"] and len(both["p_select_by_step"]) == cfg["horizon"]
     assert len(both["std_select_all"]) == len(both["std_select_none"]) == 2
     assert "P(select) of pi_phi1 per imagination step" in text
-    # (5) the action's clip: both readings of the return's pull on std_0 differ once samples leave the box
+    # (5) samples beyond the action box, and the imagined return at a forced std
     assert 0.0 < both["beyond_box_step0"] < 1.0
-    assert both["grad_std0_return_straight_through"] != both["grad_std0_return_clip"]
     assert set(both["imag_return_forced_std"]) == {"0.1", "0.3", "1.0"}
     # the imagined reward per step against the replayed one (model exploitation shows as the first far above the second)
     assert len(both["imag_reward_by_step"]) == cfg["horizon"] and both["imag_reward_by_step"] == none["imag_reward_by_step"]

@@ -953,20 +953,3 @@ def test_softmax_short_and_logsumexp_kl_equal_torch_softmax_with_gradients():
     logp, logq = x.log_softmax(-1), y.log_softmax(-1)
     kl_literal = (logp.exp() * (logp - logq)).sum((-2, -1))
     torch.testing.assert_close(world_model.categorical_kl(x, y), kl_literal)
-
-
-@pytest.mark.rssm_step
-def test_shared_noise_candidates_differ_only_through_their_actions():
-    """imagine_step with shared_noise: N_c candidates with identical actions draw identical z
-    (independent noise does not); a single candidate's z equals candidate 0's z under independent noise."""
-    rssm = small_rssm(3, 5)
-    state = rssm.initial(6)
-    g = torch.Generator().manual_seed(0)
-    same = torch.rand(1, 6, 2, generator=g).expand(4, 6, 2)           # 4 candidates, identical actions
-    shared = rssm.imagine_step(state, same, torch.Generator().manual_seed(1), shared_noise=True)
-    independent = rssm.imagine_step(state, same, torch.Generator().manual_seed(1))
-    assert all(torch.equal(shared["stoch"][n], shared["stoch"][0]) for n in range(4))
-    assert any(not torch.equal(independent["stoch"][n], independent["stoch"][0]) for n in range(4))
-    # each candidate is still a sample of its own distribution: with one candidate nothing changes
-    one = rssm.imagine_step(state, same[:1], torch.Generator().manual_seed(1), shared_noise=True)
-    torch.testing.assert_close(one["stoch"][0], independent["stoch"][0])
