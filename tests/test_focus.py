@@ -127,15 +127,14 @@ def percentile_literal(values, q):
     return xs[lo] + (pos - lo) * (xs[hi] - xs[lo])
 
 
-def actor_loss_literal(ret, S, entropy, weight, div, cst, eta, div_scale, cst_scale, baseline=None, retnorm=False):
-    """Eq. 5's actor as we weigh it: mean over (t, n) of w_t * (-(R_t - b_t) / S - eta * H_t), plus the
+def actor_loss_literal(ret, S, entropy, weight, div, cst, eta, div_scale, cst_scale, retnorm=False):
+    """Eq. 5's actor as we weigh it: mean over (t, n) of w_t * (-R_t / S - eta * H_t), plus the
     weighted first-step L_div and L_cst (divided by S too with retnorm). Lists [H][N] of floats."""
     H, N = len(ret), len(ret[0])
     total = 0.0
     for t in range(H):
         for n in range(N):
-            b = 0.0 if baseline is None else baseline[t][n]
-            total += weight[t][n] * (-(ret[t][n] - b) / S - eta * entropy[t][n])
+            total += weight[t][n] * (-ret[t][n] / S - eta * entropy[t][n])
     return total / (H * N) + (div_scale * div + cst_scale * cst) / (S if retnorm else 1.0)
 
 
@@ -198,7 +197,7 @@ def record_imagination(agent):
 def toy_action_dynamics(wm, cfg, D):
     """A world model whose next deterministic state is the action itself, h' = [a, 0...] (the latents
     stay as they are), and whose reward is the mean of that action."""
-    def imagine_step(state, action, generator=None, shared_noise=False, sample=None):   # action [N_c, N, D], state [N, ...]
+    def imagine_step(state, action, generator=None, sample=None):   # action [N_c, N, D], state [N, ...]
         lead = action.shape[:-1]
         deter = torch.cat([action, torch.zeros(*lead, cfg.deter - D)], -1)
         return {"deter": deter, "stoch": state["stoch"].expand(*lead, -1, -1),
@@ -512,30 +511,27 @@ def test_lambda_return_is_differentiable_in_reward_and_value():
 # ==============================================================================================
 
 @pytest.mark.actor_loss
-@pytest.mark.parametrize("with_baseline", [False, True])
 @pytest.mark.parametrize("retnorm", [False, True])
-def test_actor_loss_matches_the_literal_weighted_mean(with_baseline, retnorm):
-    """actor_loss = mean_{t,n} w_t (-(R_t - b_t) / S - eta H_t) + (div_scale L_div + cst_scale L_cst) / S',
+def test_actor_loss_matches_the_literal_weighted_mean(retnorm):
+    """actor_loss = mean_{t,n} w_t (-R_t / S - eta H_t) + (div_scale L_div + cst_scale L_cst) / S',
     S' = S with div_cst_retnorm, else 1, literally."""
     g = torch.Generator().manual_seed(0)
     H, N = 4, 5
     ret, ent = torch.randn(H, N, generator=g) * 10, torch.randn(H, N, generator=g)
-    weight, base = torch.rand(H, N, generator=g), torch.randn(H, N, generator=g) * 10
+    weight = torch.rand(H, N, generator=g)
     div, cst = torch.tensor(-0.7), torch.tensor(0.3)
     got = actor_loss(ret, torch.tensor(3.5), ent, weight, div, cst, eta=0.2, div_scale=0.5, cst_scale=2.0,
-                     baseline=base if with_baseline else None, div_cst_retnorm=retnorm)
-    want = actor_loss_literal(ret.tolist(), 3.5, ent.tolist(), weight.tolist(), -0.7, 0.3, 0.2, 0.5, 2.0,
-                              base.tolist() if with_baseline else None, retnorm)
+                     div_cst_retnorm=retnorm)
+    want = actor_loss_literal(ret.tolist(), 3.5, ent.tolist(), weight.tolist(), -0.7, 0.3, 0.2, 0.5, 2.0, retnorm)
     assert got.shape == () and got.item() == pytest.approx(want, rel=1e-5)
 
 
-@pytest.mark.parametrize("baseline", [False, True])
 @pytest.mark.parametrize("retnorm", [False, True])
-def test_update_actor_loss_recomputed_from_what_it_imagined(baseline, retnorm):
+def test_update_actor_loss_recomputed_from_what_it_imagined(retnorm):
     """Focus.update's actor loss, recomputed from the trajectory it imagined (eta = 0):
-    mean_{t,n} w_t * -(V^lambda_t - [v(s_t)]) / S  +  (L_div + L_cst) / [S], the brackets with
-    --actor_baseline and --div_cst_retnorm respectively."""
-    cfg = small_cfg(actor_baseline=baseline, div_cst_retnorm=retnorm, eta=0.0)
+    mean_{t,n} w_t * -V^lambda_t / S  +  (L_div + L_cst) / (N_c^2 D) / [S], imagine's Eq. 3-4 sums taken per
+    prompt pair and dimension (--div_cst_norm mean), the bracket with --div_cst_retnorm."""
+    cfg = small_cfg(div_cst_retnorm=retnorm, eta=0.0)
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
     for _ in range(300):                                    # S far from 1, so that the two forms differ
@@ -546,12 +542,10 @@ def test_update_actor_loss_recomputed_from_what_it_imagined(baseline, retnorm):
     ret = lambda_return(traj["reward"], traj["value"], traj["cont"], cfg.gamma, cfg.lam).detach()
     S = agent.retnorm.scale().item()                                     # the S the update used
     assert S > 2.0
-    terms = (traj["div"] + traj["cst"]).item()
+    terms = per_pair_and_dim(traj["div"] + traj["cst"], cfg.n_c, ACTION_DIM).item()
     assert abs(terms) > 1e-3                 # the prompts left pairs to count: the two forms differ by more than the tolerance
-    adv = ret / S - (traj["value"][:-1].detach() / S if baseline else 0.0)
-    want = (imagination_weights(traj["cont"], cfg.gamma) * -adv).mean().item() + terms / (S if retnorm else 1.0)
+    want = (imagination_weights(traj["cont"], cfg.gamma) * -ret / S).mean().item() + terms / (S if retnorm else 1.0)
     assert metrics["actor_loss"] == pytest.approx(want, rel=1e-5, abs=1e-6)
-    assert (traj["value"][1:-1] != 0).any()                              # the baseline is not zero here
 
 
 @pytest.mark.actor_loss
@@ -785,7 +779,7 @@ def test_preference_policy_sample_expands_units_to_action_dims():
 
 @pytest.mark.preference_policy
 def test_gumbel_topk_selects_exactly_k_units(monkeypatch):
-    """With prompt="gumbel_topk", every prompt selects exactly k = ceil(topk_frac * U) units, 0/1 in value
+    """With prompt_sampler="gumbel_topk", every prompt selects exactly k = ceil(topk_frac * U) units, 0/1 in value
     (up to rounding), for topk_frac = 0.25, 0.1 and 0.5, by Gumbel top-k over pi_phi1's logits."""
     seen = []
     real_topk = focus.gumbel_topk
@@ -793,11 +787,11 @@ def test_gumbel_topk_selects_exactly_k_units(monkeypatch):
     U = 10
     units = [[i] for i in range(U)]
     for frac in (0.25, 0.1, 0.5):
-        cfg = small_cfg(prompt="gumbel_topk", topk_frac=frac)
+        cfg = small_cfg(prompt_sampler="gumbel_topk", topk_frac=frac)
         torch.manual_seed(0)
         agent = Focus(20, U, units, cfg)
         feat = torch.randn(300, 20, generator=torch.Generator().manual_seed(1))
-        u, u_units, probs = agent.prompt(feat, torch.Generator().manual_seed(2))
+        u, u_units, probs = agent.sample_prompts(feat, torch.Generator().manual_seed(2))
         k = math.ceil(frac * U)
         counts = u_units.detach().round().sum(-1)
         assert torch.all(counts == k), (frac, counts.unique())
@@ -828,10 +822,10 @@ def test_prior_logits_shift_selection_frequency():
     agent = Focus(feat_dim, ACTION_DIM, UNITS, cfg, prior_logits=[4.0, -4.0, 0.0])
     torch.manual_seed(0)
     plain = Focus(feat_dim, ACTION_DIM, UNITS, cfg)
-    _, u_units, probs = agent.prompt(feat, torch.Generator().manual_seed(2))
+    _, u_units, probs = agent.sample_prompts(feat, torch.Generator().manual_seed(2))
     freq = u_units.detach().round().mean(0)
     assert freq[0] > 0.9 and freq[1] < 0.1, freq
-    _, _, plain_probs = plain.prompt(feat, torch.Generator().manual_seed(2))
+    _, _, plain_probs = plain.sample_prompts(feat, torch.Generator().manual_seed(2))
     torch.testing.assert_close(probs[:, 2], plain_probs[:, 2])         # a zero prior changes nothing
     assert (probs[:, 0] > plain_probs[:, 0]).all() and (probs[:, 1] < plain_probs[:, 1]).all()
 
@@ -894,18 +888,19 @@ def test_interaction_policy_distribution_matches_literal(use_prompt):
 # Algorithm 1 lines 8-15, literally: one start state, one candidate at a time
 # ==============================================================================================
 
-def alternating_prompts(probs, generator=None):
+def binary_prompts(probs, generator=None):
     """A deterministic stand-in for straight_through_bernoulli in imagination ([N_c, N, U] probs):
-    candidate n selects unit j when n + j is even, with the same straight-through gradient."""
+    candidate n selects unit j when bit j of n is 0 (N_c = 4, U = 2: four different prompts, so that
+    Eq. 3 and Eq. 4 both have pairs of different candidates to count), with the same straight-through gradient."""
     n = torch.arange(probs.shape[0])[:, None, None]
     j = torch.arange(probs.shape[-1])[None, None, :]
-    hard = ((n + j) % 2 == 0).to(probs.dtype).expand(probs.shape)
+    hard = ((n >> j) % 2 == 0).to(probs.dtype).expand(probs.shape)
     return hard + (probs - probs.detach())
 
 
 def imagine_literal(agent, wm, start, units, action_dim):
     """Algorithm 1 lines 9-15 with python loops over start states b, steps t and candidates n, with
-    deterministic samples (prompts as alternating_prompts, a = the policy's mean, z = the prior's mode).
+    deterministic samples (prompts as binary_prompts, a = the policy's mean, z = the prior's mode).
     Returns per-step lists of the kept feat, value, reward, cont and u."""
     N_c, H = agent.n_c, agent.cfg.horizon
     rows = []
@@ -917,7 +912,7 @@ def imagine_literal(agent, wm, start, units, action_dim):
             for n in range(N_c):
                 u = torch.zeros(1, action_dim)
                 for j, dims in enumerate(units):
-                    if (n + j) % 2 == 0:
+                    if (n >> j) % 2 == 0:
                         u[0, dims] = 1.0
                 mean, _ = agent.policy(wm.rssm.feat(state), u)              # a = mean (deterministic)
                 nxt = wm.rssm.imagine_step(state, mean)                      # [1, ...]
@@ -939,18 +934,19 @@ def imagine_literal(agent, wm, start, units, action_dim):
 def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
     """With deterministic samples, imagine's batched rollout (N_c candidates of N starts in one call)
     keeps, step by step, the same states, values, rewards, continues and prompts as a loop over each
-    start and each candidate; L_div / L_cst of step 0 are Eq. 3-4 of the N_c first actions."""
+    start and each candidate; L_div / L_cst of step 0 are the Eq. 3-4 sums of the N_c first actions
+    (Focus.update takes them per prompt pair and dimension)."""
     monkeypatch.setattr(RSSM, "_sample", mode_sample)
-    monkeypatch.setattr(focus, "straight_through_bernoulli", alternating_prompts)
-    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None, clip_grad=None: mean)
+    monkeypatch.setattr(focus, "straight_through_bernoulli", binary_prompts)
+    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None: mean)
     units = [[0], [1, 2]]
-    cfg = small_cfg(horizon=3, n_c=3)
+    cfg = small_cfg(horizon=3, n_c=4)
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
     agent = Focus(wm.rssm.feat_dim, ACTION_DIM, units, cfg)
     randomise_heads(wm, agent)
     with torch.no_grad():
-        agent.actor.net[-1].weight.mul_(3.0)                                # actions that differ
+        agent.interaction.net[-1].weight.mul_(3.0)                          # actions that differ
         post, _ = wm.rssm.observe(wm.embed(torch.randn(2, 4, OBS_DIM, generator=torch.Generator().manual_seed(1))),
                                   torch.rand(2, 4, ACTION_DIM, generator=torch.Generator().manual_seed(2)) * 2 - 1,
                                   torch.tensor([[True, False, False, False]] * 2))
@@ -966,31 +962,15 @@ def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
         for n in range(cfg.n_c):                                             # step 0, candidate by candidate
             u = want["u"].new_zeros(N, ACTION_DIM)
             for j, dims in enumerate(units):
-                if (n + j) % 2 == 0:
+                if (n >> j) % 2 == 0:
                     u[:, dims] = 1.0
             mean, std = agent.policy(wm.rssm.feat(start), u)
             torch.testing.assert_close(first["mean"][n], mean)
             torch.testing.assert_close(first["u"][n], u)
     lists = [x.tolist() for x in (first["mean"], first["std"], first["u"])]
-    norm = cfg.n_c * cfg.n_c * ACTION_DIM
-    assert traj["div"].item() == pytest.approx(diversity_literal(*lists) / norm, rel=1e-4, abs=1e-6)
-    assert traj["cst"].item() == pytest.approx(consistency_literal(*lists) / norm, rel=1e-4, abs=1e-6)
-
-
-@pytest.mark.imagine
-@pytest.mark.parametrize("shared", [False, True])
-def test_imagine_passes_shared_noise_to_every_candidate_step(shared):
-    """Every imagination step asks the world model for its N_c next states with shared_noise = cfg.shared_noise."""
-    cfg = small_cfg(shared_noise=shared)
-    wm, agent, post = make_models(cfg)
-    flags = []
-    real_step = wm.rssm.imagine_step
-    wm.rssm.imagine_step = lambda state, action, generator=None, shared_noise=False, sample=None: (
-        flags.append((action.shape[0], shared_noise, sample is None)) or real_step(state, action, generator, shared_noise,
-                                                                                   sample))
-    agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
-    # the calls that draw (sample=None); focus.py also takes the kept candidate's step again on its drawn z
-    assert [f[:2] for f in flags if f[2]] == [(cfg.n_c, shared)] * cfg.horizon
+    assert traj["div"].item() == pytest.approx(diversity_literal(*lists), rel=1e-4, abs=1e-6)
+    assert traj["cst"].item() == pytest.approx(consistency_literal(*lists), rel=1e-4, abs=1e-6)
+    assert traj["div"].item() < -1e-3 and traj["cst"].item() > 1e-3          # pairs of both kinds counted
 
 
 @pytest.mark.imagine
@@ -1023,8 +1003,7 @@ def test_resampled_candidate_action_continues_from_a_fresh_action_of_the_chosen_
     drawn = []
     real_sample_action = focus.sample_action
     monkeypatch.setattr(focus, "sample_action",
-                        lambda mean, std, generator=None, clip_grad="straight_through":
-                        drawn.append(real_sample_action(mean, std, generator, clip_grad))
+                        lambda mean, std, generator=None: drawn.append(real_sample_action(mean, std, generator))
                         or drawn[-1])
     cfg = small_cfg(horizon=1, candidate_action="resample")
     wm, agent, post = make_models(cfg)
@@ -1060,14 +1039,14 @@ def test_best_of_n_c_selection_biases_the_std_gradient_only_when_the_kept_action
     toy_action_dynamics(wm, cfg, D)
     agent.value = lambda feat: feat[..., :D].mean(-1)
     with torch.no_grad():
-        agent.actor.net[-1].weight.zero_()                              # mean 0, std 0.9 sigmoid(2) + 0.1 everywhere
-        agent.actor.net[-1].bias.zero_()
+        agent.interaction.net[-1].weight.zero_()                        # mean 0, std 0.9 sigmoid(2) + 0.1 everywhere
+        agent.interaction.net[-1].bias.zero_()
     N = 1000
     stoch = torch.nn.functional.one_hot(torch.zeros(N, 4, dtype=torch.long), 4).float()
     start = {"deter": torch.zeros(N, cfg.deter), "stoch": stoch, "logprobs": torch.log(0.97 * stoch + 0.01)}
     traj = agent.imagine(wm, start, torch.Generator().manual_seed(1))
     traj["reward"].mean().backward()
-    std_grad = agent.actor.net[-1].bias.grad[D:].mean().item()           # d return / d (std pre-activation)
+    std_grad = agent.interaction.net[-1].bias.grad[D:].mean().item()     # d return / d (std pre-activation)
     dstd = 0.9 * math.exp(-2) / (1 + math.exp(-2)) ** 2                  # d std / d pre-activation at 0
     eps_best = 1.0294                                                   # E[max of 4 standard normals]
     if mode == "keep":   # d r / d std = mean_i(eps_i) / D over the kept candidate; its mean(eps) ~ eps_best / sqrt(D)
@@ -1076,46 +1055,19 @@ def test_best_of_n_c_selection_biases_the_std_gradient_only_when_the_kept_action
         assert abs(std_grad) < 0.15 * dstd * eps_best / math.sqrt(D) / D
 
 
-@pytest.mark.parametrize("clip_grad", ["straight_through", "clip"])
-def test_sample_action_gradient_of_the_clip_against_the_closed_form(clip_grad):
-    """a = clip(m + s * eps, -1, 1). Both modes execute the same clipped action; they differ in its gradient.
-
-    For the executed action's expectation, with l = (-1 - m) / s and h = (1 - m) / s (phi, Phi: the standard
-    Normal's density and CDF):  d E[a] / d m = Phi(h) - Phi(l),   d E[a] / d s = phi(l) - phi(h)
-    (d a / d s = eps inside the box, 0 beyond it). "clip" is that derivative; "straight_through" is the
-    unclipped sample's, d / d m = 1 and d / d s = E[eps] = 0, whatever the share of samples beyond the edge."""
-    N, m0, s0 = 200_000, 0.9, 0.6
+def test_sample_action_executes_the_clipped_sample_and_passes_its_gradient_straight_through():
+    """a = clip(m + s * eps, -1, 1) in value, with the unclipped sample's gradient: d a / d m = 1 and
+    d a / d s = eps for every sample, also for the samples beyond the edge (here about 40% of them)."""
+    N, m0, s0 = 20_000, 0.9, 0.6
     mean = torch.full((N, 1), m0, requires_grad=True)
     std = torch.full((N, 1), s0, requires_grad=True)
-    g = torch.Generator().manual_seed(0)
-    a = focus.sample_action(mean, std, g, clip_grad)
-    raw = mean + std * torch.randn(N, 1, generator=torch.Generator().manual_seed(0))   # the same draw, unclipped
-    torch.testing.assert_close(a, raw.clamp(-1, 1))                    # the executed action, either way
-    a.mean().backward()
-    d_mean, d_std = mean.grad.sum().item(), std.grad.sum().item()
-    phi = lambda x: math.exp(-x * x / 2) / math.sqrt(2 * math.pi)
-    Phi = lambda x: 0.5 * (1 + math.erf(x / math.sqrt(2)))
-    lo, hi = (-1 - m0) / s0, (1 - m0) / s0
-    if clip_grad == "clip":
-        assert d_mean == pytest.approx(Phi(hi) - Phi(lo), abs=5e-3)      # 0.57: the share of samples inside
-        assert d_std == pytest.approx(phi(lo) - phi(hi), abs=5e-3)       # -0.39: a wider std only loses
-    else:
-        assert d_mean == pytest.approx(1.0)
-        assert abs(d_std) < 5e-3                                         # E[eps] = 0: no sign of the clip
-
-
-@pytest.mark.parametrize("clip_grad", ["straight_through", "clip"])
-def test_imagine_samples_every_action_with_the_configured_clip_gradient(monkeypatch, clip_grad):
-    """Both of imagine's sample_action calls (the N_c candidates, the kept prompt's fresh action) use
-    cfg.action_clip_grad."""
-    seen = []
-    real = focus.sample_action
-    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None, clip_grad="straight_through":
-                        seen.append((mean.dim(), clip_grad)) or real(mean, std, generator, clip_grad))
-    cfg = small_cfg(action_clip_grad=clip_grad, candidate_action="resample")
-    wm, agent, post = make_models(cfg)
-    agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
-    assert seen == [(3, clip_grad), (2, clip_grad)] * cfg.horizon
+    a = focus.sample_action(mean, std, torch.Generator().manual_seed(0))
+    eps = torch.randn(N, 1, generator=torch.Generator().manual_seed(0))    # the same draw
+    torch.testing.assert_close(a, (m0 + s0 * eps).clamp(-1, 1))            # the executed action
+    assert 0.3 < (m0 + s0 * eps > 1).float().mean() < 0.5                  # many samples beyond the edge
+    a.sum().backward()
+    torch.testing.assert_close(mean.grad, torch.ones(N, 1))
+    torch.testing.assert_close(std.grad, eps)                              # not 0 beyond the edge
 
 
 @pytest.mark.actor_loss
@@ -1138,7 +1090,7 @@ def test_entropy_is_the_policy_entropy_with_prompts_and_states_detached():
     assert u.grad is None                                            # sg(u)
     assert all(p.grad is None for p in agent.preference.parameters())
     assert all(p.grad is None for p in wm.parameters())              # sg(s_t): nothing flows into the dynamics
-    assert sum(p.grad.abs().sum() for p in agent.actor.parameters() if p.grad is not None) > 0
+    assert sum(p.grad.abs().sum() for p in agent.interaction.parameters() if p.grad is not None) > 0
     flat = Focus(wm.rssm.feat_dim, ACTION_DIM, UNITS, small_cfg(preference="off"))
     assert flat.entropy(dict(traj, u=None)).shape == (H, N)          # no prompt: u is None
 
@@ -1155,7 +1107,7 @@ def test_preference_off_is_a_flat_actor():
     assert agent.n_c == 1
     start = flat_start(post)
     N, F, H = start["deter"].shape[0], wm.rssm.feat_dim, cfg.horizon
-    assert agent.prompt(wm.rssm.feat(start)) == (None, None, None)
+    assert agent.sample_prompts(wm.rssm.feat(start)) == (None, None, None)
     traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
     assert traj["feat"].shape == (H + 1, N, F)
     assert traj["value"].shape == (H + 1, N)
@@ -1163,7 +1115,7 @@ def test_preference_off_is_a_flat_actor():
     assert traj["u"] is None
     assert traj["div"].item() == 0.0 and traj["cst"].item() == 0.0
     pref_before = copy.deepcopy(agent.preference.state_dict())
-    actor_before = copy.deepcopy(agent.actor.state_dict())
+    actor_before = copy.deepcopy(agent.interaction.state_dict())
     metrics = agent.update(wm, post, torch.Generator().manual_seed(1))
     assert metrics["L_div"] == 0.0 and metrics["L_cst"] == 0.0
     for key in ("actor_loss", "critic_loss", "imag_return", "policy_entropy"):
@@ -1171,7 +1123,7 @@ def test_preference_off_is_a_flat_actor():
     assert "pref_freq" not in metrics
     # the (unused) preference policy is not trained; the flat actor is
     assert all(torch.equal(v, agent.preference.state_dict()[k]) for k, v in pref_before.items())
-    assert any(not torch.equal(v, agent.actor.state_dict()[k]) for k, v in actor_before.items())
+    assert any(not torch.equal(v, agent.interaction.state_dict()[k]) for k, v in actor_before.items())
 
 
 @pytest.mark.imagine
@@ -1219,7 +1171,7 @@ def capture_grads_at_actor_step(agent, wm):
 
     def step(*args, **kwargs):
         clone = lambda ps: [None if p.grad is None else p.grad.clone() for p in ps]
-        snap["actor"] = clone(agent.actor.parameters())
+        snap["actor"] = clone(agent.interaction.parameters())
         snap["pref"] = clone(agent.preference.parameters())
         snap["critic"] = clone(agent.critic.parameters())
         snap["wm"] = clone(wm.parameters())
@@ -1241,7 +1193,7 @@ def test_update_gradient_flow():
     randomise_heads(wm, agent)
     wm.zero_grad(set_to_none=True)
     before = {name: copy.deepcopy(m.state_dict()) for name, m in
-              (("wm", wm), ("actor", agent.actor), ("pref", agent.preference),
+              (("wm", wm), ("actor", agent.interaction), ("pref", agent.preference),
                ("critic", agent.critic), ("slow", agent.slow_critic))}
     snap = capture_grads_at_actor_step(agent, wm)
     metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
@@ -1256,10 +1208,10 @@ def test_update_gradient_flow():
     assert all(g is not None for g in snap["actor"]) and sum(g.abs().sum() for g in snap["actor"]) > 0
     assert all(g is not None for g in snap["pref"]) and sum(g.abs().sum() for g in snap["pref"]) > 0
     assert all(g is None for g in snap["critic"])
-    assert changed("actor", agent.actor) and changed("pref", agent.preference)
+    assert changed("actor", agent.interaction) and changed("pref", agent.preference)
     # the critic is trained; its target is sg(V^lambda): the critic loss adds nothing to the actor's gradients
     assert changed("critic", agent.critic) and changed("slow", agent.slow_critic)
-    for g_then, p in zip(snap["actor"] + snap["pref"], list(agent.actor.parameters()) + list(agent.preference.parameters())):
+    for g_then, p in zip(snap["actor"] + snap["pref"], list(agent.interaction.parameters()) + list(agent.preference.parameters())):
         assert torch.equal(g_then, p.grad)
     # frozen() gives back requires_grad
     assert all(p.requires_grad for p in wm.parameters()) and all(p.requires_grad for p in agent.critic.parameters())
@@ -1356,9 +1308,9 @@ def test_policy_inputs_are_detached_in_imagination():
     cfg = small_cfg()
     wm, agent, post = make_models(cfg)
     seen = []
-    real_policy, real_prompt = agent.policy, agent.prompt
+    real_policy, real_prompts = agent.policy, agent.sample_prompts
     agent.policy = lambda feat, u: seen.append(("policy", feat.requires_grad)) or real_policy(feat, u)
-    agent.prompt = lambda feat, g=None, n=None: seen.append(("prompt", feat.requires_grad)) or real_prompt(feat, g, n)
+    agent.sample_prompts = lambda feat, g=None, n=None: seen.append(("prompt", feat.requires_grad)) or real_prompts(feat, g, n)
     traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
     assert traj["feat"][1:].requires_grad                               # the states do carry a graph
     assert len(seen) == 2 * cfg.horizon
@@ -1380,10 +1332,10 @@ def test_return_reaches_earlier_actions_through_the_dynamics_only():
         def policy(feat, u, real_policy=real_policy, cut=cut):
             return real_policy(feat.detach() if cut else feat, u)
         agent.policy = policy
-        agent.actor.zero_grad(set_to_none=True)
+        agent.interaction.zero_grad(set_to_none=True)
         traj = agent.imagine(wm, start, torch.Generator().manual_seed(0))
         traj["feat"][2].sum().backward()
-        grads.append([p.grad.clone() for p in agent.actor.parameters()])
+        grads.append([p.grad.clone() for p in agent.interaction.parameters()])
         agent.policy = real_policy
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b)
@@ -1422,18 +1374,23 @@ def test_mean_normalised_terms_are_bounded_by_the_largest_per_dimension_kl():
     assert -kl_max <= div.item() <= 0 <= cst.item() <= kl_max
 
 
-@pytest.mark.imagine
 @pytest.mark.parametrize("norm", ["mean", "sum"])
-def test_imagination_uses_the_chosen_div_cst_normalisation(norm):
-    """imagine's L_div and L_cst are Eq. 3-4 of its step-0 (mean, std, u), divided by N_c^2 D with
-    div_cst_norm="mean" and not divided with "sum"."""
+def test_update_uses_the_chosen_div_cst_normalisation(norm):
+    """imagine's L_div and L_cst are the Eq. 3-4 sums of its step-0 (mean, std, u) whatever div_cst_norm;
+    Focus.update logs them divided by N_c^2 D with div_cst_norm="mean", as they are with "sum" (and weighs them
+    so: test_update_actor_loss_recomputed_from_what_it_imagined)."""
     cfg = small_cfg(div_cst_norm=norm)
     wm, agent, post = make_models(cfg)
-    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
+    seen = record_imagination(agent)
+    metrics = agent.update(wm, post, torch.Generator().manual_seed(0))
+    traj = seen["traj"]
     f = traj["first"]
+    torch.testing.assert_close(traj["div"], diversity_loss(f["mean"], f["std"], f["u"]))
+    torch.testing.assert_close(traj["cst"], consistency_loss(f["mean"], f["std"], f["u"]))
     scale = cfg.n_c * cfg.n_c * ACTION_DIM if norm == "mean" else 1
-    torch.testing.assert_close(traj["div"], diversity_loss(f["mean"], f["std"], f["u"]) / scale)
-    torch.testing.assert_close(traj["cst"], consistency_loss(f["mean"], f["std"], f["u"]) / scale)
+    assert metrics["L_div"] == pytest.approx(traj["div"].item() / scale, rel=1e-6)
+    assert metrics["L_cst"] == pytest.approx(traj["cst"].item() / scale, rel=1e-6)
+    assert metrics["L_div"] < 0 < metrics["L_cst"]
 
 
 def test_imagination_weights_are_the_discounted_survival_probabilities():
@@ -1529,18 +1486,6 @@ RECORDED_AT_580524C = {
                      return_scale=1.0, value_error=0.3558475971221924, policy_entropy=4.002386569976807,
                      wm_loss=9.909122467041016, wm_grad_norm=6.516278266906738),
     ],
-    "shared_noise": [
-        dict(actor_loss=-0.12858174741268158, critic_loss=4.248215198516846, actor_grad_norm=0.1063021868467331,
-                     critic_grad_norm=1.553999900817871, imag_return=0.2881086468696594,
-                     L_div=-0.0033824669662863016, L_cst=0.0013378920266404748, action_std=0.916021466255188,
-                     return_scale=1.0, value_error=0.31605178117752075, policy_entropy=3.992839813232422,
-                     wm_loss=9.538331031799316, wm_grad_norm=6.524103164672852),
-        dict(actor_loss=-0.11133898794651031, critic_loss=4.275731086730957, actor_grad_norm=0.09847048670053482,
-                     critic_grad_norm=1.52816903591156, imag_return=0.26266324520111084,
-                     L_div=-0.0026920337695628405, L_cst=0.001519670826382935, action_std=0.9179273843765259,
-                     return_scale=1.0, value_error=0.26503533124923706, policy_entropy=4.000369071960449,
-                     wm_loss=9.909122467041016, wm_grad_norm=6.516278266906738),
-    ],
     "gumbel_topk": [
         dict(actor_loss=-0.12297240644693375, critic_loss=4.270921230316162, actor_grad_norm=0.1157633364200592,
                      critic_grad_norm=1.596230149269104, imag_return=0.3401198089122772,
@@ -1561,9 +1506,9 @@ def test_two_updates_give_the_numbers_of_commit_580524c(case):
     """The speed work on the actor-critic update (no-grad candidate selection, fast small softmax, the
     shared state's half of the first layers computed once) changes no number: two seeded updates of the
     world model and the agent give the losses and gradient norms that commit 580524c gave, for FOCUS, the
-    flat variant, and the resample, shared-noise and Gumbel top-k paths."""
+    flat variant, and the resample and Gumbel top-k paths."""
     changes = {"focus": {}, "flat": {"preference": "off"}, "resample": {"candidate_action": "resample"},
-               "shared_noise": {"shared_noise": True}, "gumbel_topk": {"prompt": "gumbel_topk"}}[case]
+               "gumbel_topk": {"prompt_sampler": "gumbel_topk"}}[case]
     cfg = small_cfg(wm_lr=3e-4, **changes)   # the world model's rate at 580524c (the tiny default then)
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
@@ -1579,13 +1524,11 @@ def test_two_updates_give_the_numbers_of_commit_580524c(case):
             assert m[k] == pytest.approx(v, rel=1e-4, abs=1e-7), (i, k)
 
 
-@pytest.mark.parametrize("div_std", ["grad", "detach", "unit"])
+@pytest.mark.parametrize("div_std", ["grad", "detach"])
 def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
     """--div_std detach: L_div of step 0 sends no gradient into the policy's std at step 0 (Eq. 3's
     KLs see the std as a constant) but still into the means and, through u, the preference policy;
-    the value of L_div is unchanged. With grad (Eq. 3 as printed) it reaches the std too. With "unit" the KLs
-    see std 1: L_div = -sum (m_n - m_k)^2 / 2 over the (selected, unselected) pairs, at most 2 per
-    pair and dimension, whatever the policy's std."""
+    the value of L_div (the Eq. 3 sum) is unchanged. With grad (Eq. 3 as printed) it reaches the std too."""
     cfg = small_cfg(div_std=div_std)
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
@@ -1594,162 +1537,39 @@ def test_div_std_detach_leaves_l_div_a_gradient_into_the_means_only(div_std):
     g_mean, g_std, g_probs = torch.autograd.grad(traj["div"], [first["mean"], first["std"], first["probs"]],
                                                  allow_unused=True, retain_graph=True)
     assert g_mean.abs().sum() > 0 and g_probs.abs().sum() > 0
-    assert (g_std is None or g_std.abs().sum() == 0) == (div_std != "grad")
-    std = torch.ones_like(first["std"]) if div_std == "unit" else first["std"]
-    want = focus.per_pair_and_dim(diversity_loss(first["mean"], std, first["u"]), cfg.n_c, ACTION_DIM)
-    torch.testing.assert_close(traj["div"], want)
-    if div_std == "unit":
-        m, u = first["mean"], first["u"]
-        literal = sum(-u[n, :, i] * (1 - u[k, :, i]) * (m[n, :, i] - m[k, :, i]) ** 2 / 2
-                      for n in range(cfg.n_c) for k in range(cfg.n_c) for i in range(ACTION_DIM)).mean()
-        torch.testing.assert_close(traj["div"], literal / (cfg.n_c ** 2 * ACTION_DIM))
-        assert -2.0 <= traj["div"].item() <= 0.0
+    assert (g_std is None or g_std.abs().sum() == 0) == (div_std == "detach")
+    torch.testing.assert_close(traj["div"], diversity_loss(first["mean"], first["std"], first["u"]))
 
 
-@pytest.mark.parametrize("mode", ["both", "div", "none"])
-def test_div_cst_prompt_grad_chooses_which_term_reaches_the_preference_policy(mode):
-    """--div_cst_prompt_grad: with "both" (Section 3.3) L_div and L_cst each send a gradient through the
-    straight-through u into pi_phi1's probabilities; "div" keeps L_div's only, "none" neither. Both
-    terms keep their values and their gradients into the interaction policy in every mode."""
-    cfg = small_cfg(div_cst_prompt_grad=mode)
+def test_l_div_and_l_cst_reach_both_policies_through_the_indicators_and_the_policy_input():
+    """Section 3.3, "we do not stop the gradient at u_n": L_div and L_cst of step 0 each send a gradient into
+    the interaction policy and, through the straight-through u, into pi_phi1's probabilities, along both of
+    u's paths: the indicators I(u = 1) = u, I(u = 0) = 1 - u, and u as pi_phi2's input. The gradient into
+    the probabilities is autograd of Eq. 3-4 with that u, not of Eq. 3-4 with the indicators held constant."""
+    cfg = small_cfg()
     wm, agent, post = make_models(cfg)
     randomise_heads(wm, agent)
     traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
     first = traj["first"]
-    reaches, actor = {}, list(agent.actor.parameters())
-    for term in ("div", "cst"):
-        # every path into pi_phi1 (the indicators and the policy's input u) passes through probs
-        g_probs, *g_actor = torch.autograd.grad(traj[term], [first["probs"], *actor], allow_unused=True, retain_graph=True)
-        assert sum(g.abs().sum() for g in g_actor if g is not None) > 0, term
-        reaches[term] = g_probs is not None and bool(g_probs.abs().sum() > 0)
-    assert reaches == {"both": {"div": True, "cst": True}, "div": {"div": True, "cst": False},
-                       "none": {"div": False, "cst": False}}[mode]
-    u = first["u"].detach()
-    std = first["std"].detach() if cfg.div_std == "detach" else first["std"]
-    torch.testing.assert_close(traj["div"], focus.per_pair_and_dim(diversity_loss(first["mean"], std, u), cfg.n_c, ACTION_DIM))
-    torch.testing.assert_close(traj["cst"], focus.per_pair_and_dim(consistency_loss(first["mean"], first["std"], u), cfg.n_c, ACTION_DIM))
-
-
-def test_zero_prompt_input_init_starts_as_the_flat_actor_and_can_still_learn_to_read_u():
-    """--prompt_input_init zero: at initialisation pi_phi2(s, u) is the same for every prompt u (its
-    weights on u are zero, those on s as PyTorch drew them), and the weights on u still get a gradient,
-    so that u can come to matter. With the default (torch), different prompts act differently from the start."""
-    feat_dim, gen = 12, torch.Generator().manual_seed(0)
-    feat = torch.randn(5, feat_dim, generator=gen)
-    u = (torch.rand(3, 5, ACTION_DIM, generator=gen) < 0.5).float()              # [N_c, N, D]
-    actors = {}
-    for init in ("torch", "zero"):
-        torch.manual_seed(0)
-        actors[init] = actor = focus.InteractionPolicy(feat_dim, ACTION_DIM, small_cfg(prompt_input_init=init))
-        mean, std = actor(feat, u)
-        same = torch.allclose(mean, mean[:1].expand_as(mean)) and torch.allclose(std, std[:1].expand_as(std))
-        assert same == (init == "zero"), init
-    (mean.sum() + std.sum()).backward()                                          # the zero-initialised one
-    assert actors["zero"].net[0].weight.grad[:, feat_dim:].abs().sum() > 0       # u can come to matter
-    torch.testing.assert_close(actors["zero"].net[0].weight[:, :feat_dim], actors["torch"].net[0].weight[:, :feat_dim])
-
-
-@pytest.mark.parametrize("indicator", ["st", "constant"])
-def test_div_cst_indicator_chooses_whether_the_indicators_pass_a_gradient(indicator):
-    """--div_cst_indicator constant: Eq. 3-4's I(u = 1), I(u = 0) are indicator functions, constants, and
-    u reaches pi_phi1 only as the interaction policy's input; "st" reads them as u, 1 - u with the
-    straight-through gradient (more of a pull on pi_phi1). Values are the same either way."""
-    cfg = small_cfg(div_cst_indicator=indicator)
-    wm, agent, post = make_models(cfg)
-    randomise_heads(wm, agent)
-    traj = agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
-    first = traj["first"]
-    norm = lambda x: focus.per_pair_and_dim(x, cfg.n_c, ACTION_DIM)
+    interaction = list(agent.interaction.parameters())
     for term, loss in (("div", diversity_loss), ("cst", consistency_loss)):
-        (got,) = torch.autograd.grad(traj[term], first["probs"], retain_graph=True)
+        got, *g_pi = torch.autograd.grad(traj[term], [first["probs"], *interaction], allow_unused=True, retain_graph=True)
+        assert sum(g.abs().sum() for g in g_pi if g is not None) > 0, term
         # the literal constructions: indicators with and without their straight-through gradient
-        (through_input,) = torch.autograd.grad(norm(loss(first["mean"], first["std"], first["u"].detach())),
+        (through_input,) = torch.autograd.grad(loss(first["mean"], first["std"], first["u"].detach()),
                                                first["probs"], retain_graph=True)
-        (through_both,) = torch.autograd.grad(norm(loss(first["mean"], first["std"], first["u"])),
+        (through_both,) = torch.autograd.grad(loss(first["mean"], first["std"], first["u"]),
                                               first["probs"], retain_graph=True)
         assert through_input.abs().sum() > 0                           # the policy's input carries a pull
         assert not torch.allclose(through_input, through_both)         # and the indicators another
-        torch.testing.assert_close(got, through_input if indicator == "constant" else through_both)
-        torch.testing.assert_close(traj[term], norm(loss(first["mean"], first["std"], first["u"].detach())))
+        torch.testing.assert_close(got, through_both)
+        torch.testing.assert_close(traj[term], loss(first["mean"], first["std"], first["u"]))
 
 
-# ----------------------------------------------------------------------------------------------
-# --repval_scale: the critic also learns from the replayed rewards (DreamerV3's replay value loss)
-# ----------------------------------------------------------------------------------------------
-
-def replay_lambda_return_literal(reward, value, cont, is_first, gamma, lam):
-    """Per window b, walking back from its last row: R_t = v_t at the last row and where row t+1 starts a
-    new episode (weight 0); else R_t = r_{t+1} + gamma c_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}) (weight 1)."""
-    B, T = len(reward), len(reward[0])
-    ret, weight = [[0.0] * T for _ in range(B)], [[0.0] * T for _ in range(B)]
-    for b in range(B):
-        for t in reversed(range(T)):
-            if t == T - 1 or is_first[b][t + 1]:
-                ret[b][t] = value[b][t]
-            else:
-                ret[b][t] = reward[b][t + 1] + gamma * cont[b][t + 1] * (
-                    (1 - lam) * value[b][t + 1] + lam * ret[b][t + 1])
-                weight[b][t] = 1.0
-    return ret, weight
-
-
-@pytest.mark.parametrize("lam", [0.95, 0.0, 1.0])
-def test_replay_lambda_return_matches_literal_loop(lam):
-    """The batched replay return equals the literal loop, on windows that cross into a new episode
-    (is_first inside the window) and hold a terminal (c = 0)."""
-    g = torch.Generator().manual_seed(0)
-    B, T = 3, 7
-    reward, value = torch.rand(B, T, generator=g), 10 * torch.rand(B, T, generator=g)
-    cont = torch.ones(B, T)
-    cont[0, 4] = 0.0                                  # window 0: a terminal at row 4
-    is_first = torch.zeros(B, T, dtype=torch.bool)
-    is_first[1, 3] = True                             # window 1: a new episode from row 3 on
-    is_first[2, 6] = True                             # window 2: only its last row is the next episode
-    is_first[2, 0] = True                             # a first row of the window's own episode changes nothing
-    got, weight = focus.replay_lambda_return(reward, value, cont, is_first, 0.9, lam)
-    want, want_w = replay_lambda_return_literal(reward.tolist(), value.tolist(), cont.tolist(), is_first.tolist(), 0.9, lam)
-    torch.testing.assert_close(got, torch.tensor(want), rtol=1e-5, atol=1e-5)
-    assert weight.tolist() == want_w
-    assert weight[1, 2] == 0 and got[1, 2] == value[1, 2]        # the step into the next episode is no transition
-
-
-def test_replay_lambda_return_by_hand():
-    """T = 3, rewards (., 1, 2), values (10, 20, 30), gamma 0.5: R_2 = v_2 = 30 (weight 0); with lam = 0
-    R_1 = 2 + 0.5 * 30 = 17, R_0 = 1 + 0.5 * 20 = 11; with lam = 1 R_0 = 1 + 0.5 * 17 = 9.5."""
-    reward, value = torch.tensor([[5.0, 1.0, 2.0]]), torch.tensor([[10.0, 20.0, 30.0]])
-    cont, is_first = torch.ones(1, 3), torch.tensor([[True, False, False]])
-    ret, weight = focus.replay_lambda_return(reward, value, cont, is_first, 0.5, 0.0)
-    assert ret.tolist() == [[11.0, 17.0, 30.0]] and weight.tolist() == [[1.0, 1.0, 0.0]]
-    ret, _ = focus.replay_lambda_return(reward, value, cont, is_first, 0.5, 1.0)
-    assert ret.tolist() == [[9.5, 17.0, 30.0]]
-
-
-def test_repval_trains_the_critic_on_the_replay_and_leaves_the_actor_step_alone():
-    """With --repval_scale the actor's step is the same (the replay loss is the critic's alone, taken after
-    the actor's step, and draws no random numbers); the critic's differs; without the batch it refuses."""
-    batch = random_batch(4, 8, torch.Generator().manual_seed(0))     # the batch make_models filtered into post
-    states = {}
-    for scale in (0.0, 0.3):
-        cfg = small_cfg(repval_scale=scale)
-        wm, agent, post = make_models(cfg)
-        if scale:
-            with pytest.raises(ValueError, match="replay"):
-                agent.update(wm, post, torch.Generator().manual_seed(0))
-        metrics = agent.update(wm, post, torch.Generator().manual_seed(0), replay=batch)
-        assert ("repval_loss" in metrics) == (scale > 0)
-        states[scale] = (copy.deepcopy(agent.actor.state_dict()), copy.deepcopy(agent.critic.state_dict()), metrics)
-    (actor0, critic0, m0), (actor1, critic1, m1) = states[0.0], states[0.3]
-    assert all(torch.equal(v, actor1[k]) for k, v in actor0.items())
-    assert m0["actor_loss"] == m1["actor_loss"]
-    assert any(not torch.equal(v, critic1[k]) for k, v in critic0.items())
-    assert math.isfinite(m1["repval_loss"]) and m1["critic_loss"] > m0["critic_loss"]
-
-
-def one_gated_update(spread=None, rewarded=None, train_wm=False, **flags):
-    """One Focus.update of a fresh agent under small_cfg(**flags) -> (metrics, its parameters after the step).
-    spread: set ReturnNorm's EMAs to returns that have spread by that much, as a run would have them.
-    rewarded: passed on (what --div_cst_gate_by reward reads). train_wm: imagine in a world model trained for one
-    step (returns not all 0) rather than an untrained one (zero-initialised heads: every return 0)."""
+def one_gated_update(spread=None, **flags):
+    """One Focus.update of a fresh agent under small_cfg(**flags) -> (metrics, its parameters after the step),
+    imagined in an untrained world model (zero-initialised heads: every return 0).
+    spread: set ReturnNorm's EMAs to returns that have spread by that much, as a run would have them."""
     cfg = small_cfg(**flags)
     torch.manual_seed(0)
     wm = WorldModel((OBS_DIM,), ACTION_DIM, cfg)
@@ -1758,12 +1578,9 @@ def one_gated_update(spread=None, rewarded=None, train_wm=False, **flags):
         agent.retnorm.lo.fill_(-spread / 2)
         agent.retnorm.hi.fill_(spread / 2)
     batch = random_batch(cfg.batch_size, cfg.batch_length, torch.Generator().manual_seed(0))
-    if train_wm:
-        post, _ = wm.update(batch)
-    else:
-        with torch.no_grad():
-            post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
-    m = agent.update(wm, post, torch.Generator().manual_seed(0), rewarded=rewarded)
+    with torch.no_grad():
+        post, _ = wm.rssm.observe(wm.embed(batch["obs"]), batch["action"], batch["is_first"])
+    m = agent.update(wm, post, torch.Generator().manual_seed(0))
     return m, [p.detach().clone() for p in agent.parameters()]
 
 
@@ -1783,24 +1600,3 @@ def test_div_cst_gate_is_zero_while_the_returns_do_not_spread_and_one_once_they_
     assert all(torch.equal(a, b) for a, b in zip(p_sg, p_sp)) and spread_gated["actor_loss"] == spread_plain["actor_loss"]
     # the metric says what the gate gave: about 0 with every return 0, 1 once they spread (absent without the gate)
     assert gated["div_cst_gate"] < 1e-6 and spread_gated["div_cst_gate"] == 1.0 and "div_cst_gate" not in plain
-
-
-def test_div_cst_gate_by_reward_is_shut_until_the_replay_is_rewarded_and_then_leaves_every_number_as_without_it():
-    """--div_cst_gate_by reward: the gate is 0 while the replay holds no non-zero reward (the update equals the one
-    with div_scale = cst_scale = 0, bit for bit) and 1 from the first one on (the update equals the one without the
-    gate, bit for bit: a dense-reward task trains as without the gate). It needs to be told which: no default."""
-    def one_update(rewarded=None, **flags):   # in a world model trained one step, so that the returns are not all 0
-        return one_gated_update(rewarded=rewarded, train_wm=True, **flags)
-
-    same = lambda ps, qs: all(torch.equal(a, b) for a, b in zip(ps, qs))
-    shut, p_shut = one_update(False, div_cst_gate=True, div_cst_gate_by="reward")
-    off, p_off = one_update(div_scale=0.0, cst_scale=0.0)
-    opened, p_open = one_update(True, div_cst_gate=True, div_cst_gate_by="reward")
-    plain, p_plain = one_update(div_cst_gate=False)
-    assert same(p_shut, p_off) and shut["actor_loss"] == off["actor_loss"] and shut["L_div"] != 0.0
-    assert same(p_open, p_plain) and opened["actor_loss"] == plain["actor_loss"]
-    assert not same(p_shut, p_open)                   # the gate does something: L_div and L_cst move the policy
-    assert shut["div_cst_gate"] == 0.0 and opened["div_cst_gate"] == 1.0
-    with pytest.raises(ValueError, match="rewarded="):
-        one_update(None, div_cst_gate=True, div_cst_gate_by="reward")
-    one_update(None, div_cst_gate=True, div_cst_gate_by="spread")    # the spread gate reads the returns alone
