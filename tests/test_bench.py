@@ -248,7 +248,8 @@ def test_the_defaults_sets_run_the_defaults():
     """<task>/defaults and <task>/flat_defaults name what they report only while FOCUS_DEFAULTS resolves to the
     tiny defaults and FLAT_DEFAULTS to the flat variant at them; and each set a targets row or ratio reads is a
     sweep set, so that `bench.py sweep --sets NAME` reruns it."""
-    resolve = lambda flags: dataclasses.asdict(config.parse_args(["--task", "walker_stand", *flags])[0])
+    # (a fixed --logdir: the default one is named by the clock's second, which may tick between two calls)
+    resolve = lambda flags: dataclasses.asdict(config.parse_args(["--task", "walker_stand", "--logdir", "d", *flags])[0])
     assert resolve(bench.SWEEP_SETS[bench.FOCUS_DEFAULTS]) == resolve([])
     # the flat sets run before the gate name it off as their logs ran; it weighs L_div, L_cst, which they have not
     no_gate = lambda cfg: {k: v for k, v in cfg.items() if k != "div_cst_gate"}
