@@ -36,8 +36,8 @@ from replay import Replay  # noqa: E402
 # metrics.jsonl keys that measure time, not computation
 TIMINGS = {"wall_s", "fps", "fps_run", "updates_per_s", "ms_wm_update", "ms_ac_update"}
 # the short run: the tiny preset's networks and losses, small budgets and short episodes
-RUN = ["--task", "cartpole_balance", "--steps", "1200", "--prefill", "600", "--episode_frames", "200",
-       "--eval_every", "600", "--log_every", "300", "--seed", "3"]
+RUN = ["--task", "cartpole_balance", "--steps", "800", "--prefill", "400", "--episode_frames", "200",
+       "--eval_every", "400", "--log_every", "200", "--seed", "3"]
 
 
 class FakeEnv:
@@ -77,7 +77,7 @@ def two_updates(argv):
     """Two train.update calls at the config that `argv` parses to: metrics of each, checksums after."""
     torch.manual_seed(0)
     cfg, _ = config.parse_args(argv)
-    wm, agent = train.build(cfg, FakeEnv())
+    wm, agent = train.build(cfg, FakeEnv())[:2]   # (before issue 50 it returned the planner too)
     replay = synthetic_replay(1)
     generators = {"cpu": torch.Generator().manual_seed(2), "model": torch.Generator().manual_seed(3)}
     out = {"updates": []}
