@@ -16,6 +16,9 @@ do, and why. Each command prints a table and, as its LAST line, one JSON object 
                                   # what planning (Eq. 6) does at acting time, apart from the data it collected
     python diagnose.py smcrank runs/a --states 100
                                   # SMC's particles executed in the real env: does Eq. 6's log w rank them right?
+    python diagnose.py optimism runs/a
+                                  # where the reward model (Eq. 7) and the policy's imagination put the reward,
+                                  # against the rewarded steps the replay holds (a sparse task's optimism)
     python diagnose.py noreward --task finger_spin --sets focus_tr64_retnorm_s64 focus_tr64_retnorm_s64_no_div_cst
                                   # actor-critic updates where every reward and value is 0 (no reward found
                                   # yet): what L_div (Eq. 3), L_cst (Eq. 4) and the entropy do to the policy
@@ -396,6 +399,58 @@ def noreward(args):
 
 
 # ----------------------------------------------------------------------------------------------
+# optimism: what the world model promises against what the replay holds (sparse rewards)
+# ----------------------------------------------------------------------------------------------
+
+def optimism(args):
+    """On a trained run's replay, where its reward model (Eq. 7) and its imagination (Algorithm 1 lines 8-15) put
+    the reward: the share of steps that are rewarded (reward > --hit) in the data and in the last --recent
+    episodes (what the policy really gets), the reward predicted at the posterior states of rewarded and
+    unrewarded steps, the same along the replayed actions 1, 5 and 15 prior steps after a posterior state
+    (the dynamics alone), and the reward the policy's own imagination collects from those states."""
+    cfg, wm, agent, replay = load_run(args.run)
+    g = torch.Generator().manual_seed(args.seed)
+    recent = replay.episodes[-args.recent:]
+    rows = {"replay_hit_rate": statistics.fmean((ep["reward"][1:] > args.hit).float().mean().item() for ep in replay.episodes),
+            "recent_hit_rate": statistics.fmean((ep["reward"][1:] > args.hit).float().mean().item() for ep in recent),
+            "recent_reward_per_step": statistics.fmean(ep["reward"][1:].mean().item() for ep in recent)}
+    T = max(cfg.batch_length, 24)                           # long enough for 15 prior steps after row T // 4
+    batch = replay.sample(args.batch, T, g)                                      # [B, T, ...]
+    post = posterior_states(wm, batch, g)
+    with torch.no_grad():
+        r, pred = batch["reward"], wm.reward.mean(wm.rssm.feat(post))            # [B, T] each
+        hit = r > args.hit
+        split = lambda p, h: {"at_hits": p[h].mean().item() if h.any() else None,
+                              "at_misses": p[~h].mean().item() if (~h).any() else None,
+                              "misses_predicted_hits": (p[~h] > args.hit).float().mean().item() if (~h).any() else None}
+        rows["posterior"] = split(pred, hit)
+        # the prior along the replayed actions: k steps after the posterior state of row t0
+        t0, open_loop = T // 4, {}
+        state = {k: v[:, t0] for k, v in post.items()}
+        for k in range(1, 16):
+            state = wm.rssm.imagine_step(state, batch["action"][:, t0 + k], generator=g)
+            if k in (1, 5, 15):
+                open_loop[k] = split(wm.reward.mean(wm.rssm.feat(state)), hit[:, t0 + k])
+        rows["open_loop"] = open_loop
+        # the policy's own imagination from the same posterior states (as Focus.update starts it)
+        start = {k: v.flatten(0, 1) for k, v in post.items()}
+        traj = agent.imagine(wm, start, g)
+        rows["imagined_reward_per_step"] = traj["reward"].mean().item()
+        rows["imagined_hit_rate"] = (traj["reward"] > args.hit).float().mean().item()
+        rows["value_at_starts"] = traj["value"][0].mean().item()
+    fmt = lambda x: "-" if x is None else f"{x:.3f}"
+    print(f"{args.run}: rewarded steps {rows['replay_hit_rate']:.3f} of the replay, {rows['recent_hit_rate']:.3f} "
+          f"of its last {len(recent)} episodes ({rows['recent_reward_per_step']:.3f} reward per step)")
+    print("| where | predicted at rewarded steps | at unrewarded | unrewarded predicted above --hit |")
+    print("| --- | --- | --- | --- |")
+    for name, d in [("posterior", rows["posterior"])] + [(f"prior, {k} steps on", d) for k, d in open_loop.items()]:
+        print(f"| {name} | {fmt(d['at_hits'])} | {fmt(d['at_misses'])} | {fmt(d['misses_predicted_hits'])} |")
+    print(f"the policy's imagination: {rows['imagined_reward_per_step']:.3f} reward per step, "
+          f"{rows['imagined_hit_rate']:.3f} of its steps above --hit; v at the starts {rows['value_at_starts']:.2f}")
+    print(json.dumps({"run": args.run, **rows}))
+
+
+# ----------------------------------------------------------------------------------------------
 # smcrank: do SMC's weights pick the particles that really do better? (results/sweep.md)
 # ----------------------------------------------------------------------------------------------
 
@@ -676,6 +731,12 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=400)
     p.add_argument("--every", type=int, default=50, help="print every this many updates")
     p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("optimism", help="where the reward model and the policy's imagination put the reward, against the replay")
+    p.add_argument("run", help="run directory with checkpoint.pt and config.json")
+    p.add_argument("--hit", type=float, default=0.5, help="a step is rewarded when its reward is above this")
+    p.add_argument("--recent", type=int, default=10, help="the last this many replayed episodes: what the policy gets")
+    p.add_argument("--batch", type=int, default=64, help="replay windows to read")
+    p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("smcrank", help="do SMC's weights rank its particles by what they really get? (real rollouts)")
     p.add_argument("runs", nargs="+", help="run directories with checkpoint.pt and config.json")
     p.add_argument("--states", type=int, default=100, help="real states per run (from one evaluation episode)")
@@ -683,7 +744,7 @@ def main(argv=None):
     p.add_argument("--extra", default="", help='flags for the planner, e.g. --extra "--smc_loglik true"')
     args = parser.parse_args(argv)
     {"probe": probe, "wmfit": wmfit, "acfit": acfit, "planeval": planeval, "noreward": noreward,
-     "smcrank": smcrank}[args.command](args)
+     "smcrank": smcrank, "optimism": optimism}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -113,3 +113,27 @@ def test_probe_reports_which_terms_pull_on_the_std_and_the_prompts(finished_run,
     assert len(both["imag_reward_by_step"]) == cfg["horizon"] and both["imag_reward_by_step"] == none["imag_reward_by_step"]
     assert both["replay_reward_max"] >= both["replay_reward_mean"]
     assert "imagined reward per step" in text and "critic's value per imagination step" in text
+
+
+@pytest.mark.end_to_end
+def test_optimism_reads_the_replay_and_the_reward_model_of_the_run(finished_run, capsys):
+    """diagnose.py optimism: the rewarded share of the replay is that of the checkpoint's episodes; the reward the
+    model predicts at rewarded and unrewarded posterior states, along the replayed actions and in the policy's own
+    imagination are means of its reward head (finite, within its support); the same seed gives the same report."""
+    _, _, _, replay = diagnose.load_run(finished_run)
+    rates = [(ep["reward"][1:] > 0.5).float().mean().item() for ep in replay.episodes]
+    reports = []
+    for _ in range(2):
+        diagnose.main(["optimism", str(finished_run), "--batch", "4", "--recent", "2"])
+        text = capsys.readouterr().out
+        reports.append(json.loads(text.strip().splitlines()[-1]))
+    out = reports[0]
+    assert reports[0] == reports[1]
+    assert out["replay_hit_rate"] == pytest.approx(sum(rates) / len(rates))
+    assert out["recent_hit_rate"] == pytest.approx(sum(rates[-2:]) / 2)
+    assert sorted(out["open_loop"]) == ["1", "15", "5"]
+    for d in [out["posterior"], *out["open_loop"].values()]:
+        for v in d.values():
+            assert v is None or (math.isfinite(v) and -20 <= v <= 20)
+    assert 0.0 <= out["imagined_hit_rate"] <= 1.0 and math.isfinite(out["imagined_reward_per_step"])
+    assert "| posterior |" in text and "the policy's imagination" in text
