@@ -46,8 +46,10 @@ class Config:
     steps: int = field(default=20_000, metadata={"help": "total budget in env frames (simulator control steps), prefill included"})
     prefill: int = field(default=2_500, metadata={"help": "env frames of random-action episodes collected before training"})
     # NOTE (not in the paper): train_ratio 64 with imagination from 64 of the B*T = 512 replayed states: the world
-    # model gets two updates per 16 frames, the actor-critic as many imagined starts per frame as at 32 with 128
-    # starts, and at this size it was the best return per wall-clock minute (results/sweep.md).
+    # model gets two updates per 16 frames, the actor-critic as many imagined starts per frame as at 32 with 128.
+    # At 32 the flat variant stayed below DreamerV3's published 50K returns on two of the three tuned tasks and
+    # FOCUS below the flat variant; at 64 with 64 starts the flat variant is above them on walker_stand and
+    # cartpole_balance and FOCUS level with it on all three (results/sweep.md, results/README.md).
     train_ratio: float = field(default=64.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
     eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
