@@ -68,8 +68,9 @@ class Config:
     cnn_depth: int = field(default=16, metadata={"help": "channels of the first CNN stage (doubled per stage; obs=pixels)"})
     # NOTE (not in the paper): the tiny preset's learning rates (1e-3 world model, 3e-4 actor and critic) and
     # gamma 0.99 depart from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more
-    # updates; a tiny 50K run makes about 5,900. With DreamerV3's the critic's targets had barely moved after
-    # 50K frames; gamma 0.99 is TD-MPC2's rule for 500-decision episodes (results/sweep.md).
+    # updates; a tiny 50K run makes about 5,900. With DreamerV3's the imagined returns (the critic's targets) were
+    # still far below the returns obtained after 50K frames; gamma 0.99 is TD-MPC2's rule for 500-decision episodes
+    # (results/sweep.md).
     wm_lr: float = field(default=1e-3, metadata={"help": "world-model Adam learning rate (paper preset: DreamerV3's 1e-4)"})
     wm_eps: float = field(default=1e-8, metadata={"help": "world-model Adam epsilon (DreamerV3)"})
     wm_clip: float = field(default=1000.0, metadata={"help": "world-model gradient-norm clip (DreamerV3)"})

@@ -544,8 +544,8 @@ class Focus(nn.Module):
             div, cst = per_pair_and_dim(div, self.n_c, self.action_dim), per_pair_and_dim(cst, self.n_c, self.action_dim)
         # NOTE (not in the paper): before the first reward every imagined return is 0 or nearly, so Eq. 5's actor
         # loss is L_div + L_cst - eta * H alone, and L_div drives pi_phi2's tanh mean to the edge of the action
-        # box, where it passes no gradient (on finger_spin seeds whose prefill held no reward, FOCUS scored 0;
-        # `python diagnose.py noreward`, results/sweep.md). The gate opens as the returns spread.
+        # box, where it passes no gradient (without the gate FOCUS scored 0 on finger_spin seeds whose prefill
+        # held no reward; `python diagnose.py noreward`, results/sweep.md). The gate opens as the returns spread.
         gate = self.retnorm.spread().clamp(0.0, 1.0) if cfg.div_cst_gate else 1.0
         loss_actor = actor_loss(ret, S, entropy, weight, div, cst, cfg.eta, cfg.div_scale * gate,
                                 cfg.cst_scale * gate, div_cst_retnorm=cfg.div_cst_retnorm)
