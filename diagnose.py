@@ -190,6 +190,19 @@ def probe(args):
 # wmfit: how fast a fresh world model learns what the reward depends on (results/sweep.md)
 # ----------------------------------------------------------------------------------------------
 
+def open_loop_rewards(wm, post, batch, generator, steps=15):
+    """The reward the prior predicts k = 1 .. steps steps after the posterior state of row t0 = T // 4 of a
+    replayed [B, T] batch, along the replayed actions (the dynamics alone, no new observation):
+    -> (t0, [reward [B] after 1 step, ..., after `steps` steps]). Without gradients."""
+    t0, rewards = batch["action"].shape[1] // 4, []
+    state = {k: v[:, t0] for k, v in post.items()}
+    with torch.no_grad():
+        for k in range(1, steps + 1):
+            state = wm.rssm.imagine_step(state, batch["action"][:, t0 + k], generator=generator)
+            rewards.append(wm.reward.mean(wm.rssm.feat(state)))
+    return t0, rewards
+
+
 def world_model_report(wm, batch, generator):
     """What a world model knows on a held-out [B, T] batch: the reward it predicts from the posterior
     on steps with the batch's lowest and highest true reward, the open-loop reward error k = 1, 5, 15
@@ -201,11 +214,8 @@ def world_model_report(wm, batch, generator):
         feat, r = wm.rssm.feat(post), batch["reward"]
         pred = wm.reward.mean(feat)
         low, high = r <= r.min() + 1e-3, r >= r.max() - 1e-3
-        t0, errors = batch["obs"].shape[1] // 4, []
-        state = {k: v[:, t0] for k, v in post.items()}
-        for k in range(1, 16):
-            state = wm.rssm.imagine_step(state, batch["action"][:, t0 + k], generator=generator)
-            errors.append((wm.reward.mean(wm.rssm.feat(state)) - r[:, t0 + k]).abs().mean().item())
+        t0, predicted = open_loop_rewards(wm, post, batch, generator)
+        errors = [(p - r[:, t0 + k]).abs().mean().item() for k, p in enumerate(predicted, 1)]
         out = {"reward_mae": (pred - r).abs().mean().item(),
                "pred_at_lowest": pred[low].mean().item(), "lowest": r.min().item(),
                "pred_at_highest": pred[high].mean().item(), "highest": r.max().item(),
@@ -425,12 +435,8 @@ def optimism(args):
                               "misses_predicted_hits": (p[~h] > args.hit).float().mean().item() if (~h).any() else None}
         rows["posterior"] = split(pred, hit)
         # the prior along the replayed actions: k steps after the posterior state of row t0
-        t0, open_loop = T // 4, {}
-        state = {k: v[:, t0] for k, v in post.items()}
-        for k in range(1, 16):
-            state = wm.rssm.imagine_step(state, batch["action"][:, t0 + k], generator=g)
-            if k in (1, 5, 15):
-                open_loop[k] = split(wm.reward.mean(wm.rssm.feat(state)), hit[:, t0 + k])
+        t0, predicted = open_loop_rewards(wm, post, batch, g)
+        open_loop = {k: split(predicted[k - 1], hit[:, t0 + k]) for k in (1, 5, 15)}
         rows["open_loop"] = open_loop
         # the policy's own imagination from the same posterior states (as Focus.update starts it)
         start = {k: v.flatten(0, 1) for k, v in post.items()}
