@@ -31,7 +31,7 @@ from focus import Focus
 from planner import make_planner
 from config import PRESETS, Config
 from replay import Replay
-from train import EVAL_SEED_OFFSET, update
+from train import eval_seeds, update
 from world_model import WorldModel
 
 
@@ -146,7 +146,7 @@ def bench_fixed(args, out):
         ac_ms = statistics.median(m["ms_ac_update"] for m in ms)
         from train import Acting
         acting = Acting(wm, make_planner(cfg, wm, agent), 21, torch.device(args.device))
-        obs, gen = torch.randn(67), torch.Generator(device=args.device).manual_seed(0)
+        obs, gen = torch.randn(1, 67), torch.Generator(device=args.device).manual_seed(0)
         act_ms = median_ms(lambda: acting(obs, gen), 50)
         wm_gflop, ac_gflop = gflop_per_update(cfg, args.device)
         print(f"{variant:>8} {cfg.n_c:>4} {wm_ms:8.1f} {ac_ms:8.1f} {act_ms:13.2f} {wm_gflop:9.2f} {ac_gflop:9.2f} "
@@ -192,7 +192,7 @@ def bench_throughput(args):
     gen = torch.Generator(device=args.device).manual_seed(0)
     obs, t, frames = env.reset(), time.perf_counter(), 0
     for _ in range(100):
-        obs, _, _, _ = env.step(acting(obs, gen)[0])
+        obs, _, _, _ = env.step(acting(obs[None], gen)[0][0])
         frames += env.action_repeat
     out["humanoid_smc_acting_fps"] = round(frames / (time.perf_counter() - t), 1)
     print(f"humanoid_walk env frames/s: random actions {out['humanoid_random_fps']}, "
@@ -640,20 +640,20 @@ def bench_sweep(args):
 # ----------------------------------------------------------------------------------------------
 
 def bench_random(args):
-    """Uniform actions in [-1, 1] for whole episodes, on the env train.py evaluates seed 0 on."""
+    """Uniform actions in [-1, 1] for whole episodes, on the envs train.py evaluates seed 0 on."""
     out = {}
     for task in args.tasks:
-        env = envs.make_env(task, seed=0 + EVAL_SEED_OFFSET, action_repeat=args.action_repeat)
         g = torch.Generator().manual_seed(0)
         returns = []
-        for _ in range(args.episodes):
+        for seed in eval_seeds(0, args.episodes):
+            env = envs.make_env(task, seed=seed, action_repeat=args.action_repeat)
             env.reset()
             done, ret = False, 0.0
             while not done:
                 _, reward, done, _ = env.step(torch.rand(env.action_dim, generator=g) * 2 - 1)
                 ret += reward
             returns.append(ret)
-        env.close()
+            env.close()
         out[task] = {"mean": round(statistics.fmean(returns), 1), "std": round(statistics.pstdev(returns), 1),
                      "episodes": args.episodes}
         print(f"{task}: random-policy return {out[task]['mean']} +- {out[task]['std']} over {args.episodes} episodes")

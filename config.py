@@ -52,7 +52,8 @@ class Config:
     # cartpole_balance and FOCUS level with it on all three (results/sweep.md, results/README.md).
     train_ratio: float = field(default=64.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
     eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
-    eval_episodes: int = field(default=1, metadata={"help": "episodes per evaluation (0 = no evaluation)"})
+    # 10 episodes side by side (one batched plan per decision) cost about 4-6x one episode on two cores
+    eval_episodes: int = field(default=10, metadata={"help": "episodes per evaluation, run side by side (0 = no evaluation)"})
     log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
     checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})
     episode_frames: int = field(default=0, metadata={"help": "truncate episodes after this many env frames (0 = the task's limit: 1000 in DMC, 50-200 in MyoSuite)"})

@@ -44,7 +44,6 @@ from bench import SWEEP_SETS, build, fake_replay
 from config import Config
 from planner import make_planner, smc_log_weights
 from replay import Replay
-from train import EVAL_SEED_OFFSET
 from world_model import gumbel_noise
 
 
@@ -605,7 +604,7 @@ def smcrank(args):
     draw that picked, say, bolder actions would show here even where the ranking columns say nothing."""
     import planner as planner_module
     from config import parse_args
-    from train import Acting, env_options, eval_generator
+    from train import Acting, env_options, eval_generator, eval_seeds
     print("| run | states | rank corr. (median) | draw's gain | best particle's gain | std of real log w | "
           "imagined - real log w | ESS (median) | first step: rank corr. | first step: draw's gain | first step: std | "
           "rewards alone: rank corr. | critic's part alone: rank corr. | imagined vs real first step: rank corr. | "
@@ -617,7 +616,7 @@ def smcrank(args):
         if cfg.n_p < 2:
             raise SystemExit("smcrank: a ranking needs --n_p 2 or more particles")
         wm, agent = _load_for_eval(cfg, run)
-        env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
+        env = envs.make_env(cfg.task, seed=eval_seeds(cfg.seed, 1)[0], **env_options(cfg))
         if not hasattr(env, "dmc"):
             raise SystemExit(f"smcrank: DeepMind Control tasks only (it saves and restores their MuJoCo state); got {cfg.task}")
         acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device("cpu"))
@@ -636,7 +635,8 @@ def smcrank(args):
                 for rec in (recorder, value_rec, reward_rec):
                     rec.calls.clear()
                     rec.args.clear()
-                action, info = acting(obs, generator)
+                action, info = acting(obs[None], generator)            # one episode: the batch's row 0
+                action, info = action[0], {k: v[0] for k, v in info.items()}
                 # at every decision: the executed first action against all N_p particles' first actions
                 first, (mean, std) = recorder.calls[0], recorder.args[0][:2]
                 for key, x in zip(("drawn_abs", "drawn_edge", "drawn_z2"),

@@ -303,6 +303,50 @@ class Env:
         return a.numpy()
 
 
+class VecEnv:
+    """N environments of one task stepped as one batch of tensors, one after another in this process.
+
+    reset() -> obs [N, ...]
+    step(actions [N, A]) -> (obs [N, ...], reward float64 [N], done bool [N], infos: N dicts)
+
+    An env whose episode has ended is not stepped again until the next reset(): it reports its last
+    observation, reward 0 and done True, and its row of `actions` is ignored. So N evaluation
+    episodes run side by side even where some end early (a true terminal, a PhysicsError).
+    """
+
+    def __init__(self, envs):
+        if not envs:
+            raise ValueError("VecEnv needs at least one env")
+        self.envs = list(envs)
+        first = self.envs[0]
+        self.n, self.action_dim, self.obs_shape = len(self.envs), first.action_dim, first.obs_shape
+        self.control_units, self.unit_names = first.control_units, first.unit_names
+        self._obs, self._done = None, [True] * self.n
+
+    def reset(self):
+        self._obs = [env.reset() for env in self.envs]
+        self._done = [False] * self.n
+        return torch.stack(self._obs)
+
+    def step(self, actions):
+        if tuple(actions.shape) != (self.n, self.action_dim):
+            raise ValueError(f"actions must have shape ({self.n}, {self.action_dim}), got {tuple(actions.shape)}")
+        reward, infos = torch.zeros(self.n, dtype=torch.float64), [{} for _ in range(self.n)]
+        for i, env in enumerate(self.envs):
+            if not self._done[i]:
+                self._obs[i], reward[i], self._done[i], infos[i] = env.step(actions[i])
+        return torch.stack(self._obs), reward, torch.tensor(self._done), infos
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+def make_vec_env(task, seeds, **kwargs):
+    """A VecEnv of len(seeds) copies of make_env(task, seed=s, **kwargs), one per seed."""
+    return VecEnv([make_env(task, seed=s, **kwargs) for s in seeds])
+
+
 def _check_action(action, action_dim, task):
     """An agent action (tensor or sequence) -> float64 CPU tensor [action_dim] clamped to [-1, 1],
     or a ValueError that says what is wrong with it."""

@@ -9,9 +9,10 @@ and the baselines the paper compares it with.
             exp(temperature * (G - G_max)), warm start from the previous plan, one elite drawn.
     policy  no planning (the "w/o planning" ablation): u ~ pi_phi1, a ~ pi_phi2, once.
 
-Every planner takes the current posterior state (a dict of [1, ...] tensors, from RSSM.obs_step)
-and returns (action [D], info). All particles / samples of a step live in one batched tensor, and a
-torch.Generator (on the model's device) makes a call repeatable.
+Every planner takes a batch of B current posterior states (a dict of [B, ...] tensors, from RSSM.obs_step:
+B = 1 while collecting, B = the evaluation episodes run side by side) and returns (actions [B, D], info),
+one plan per state. All particles / samples of a step live in one batched tensor, and a torch.Generator
+(on the model's device) makes a call repeatable.
 """
 import math
 
@@ -32,8 +33,13 @@ def smc_log_weights(rewards, values, gamma):  # Eq. 6
 
 
 def _repeat(state, n):
-    """A [1, ...] state -> the same state n times: [n, ...]."""
-    return {k: v.expand(n, *v.shape[1:]) for k, v in state.items()}
+    """B states [B, ...] -> each n times: [B * n, ...], row b * n + i is copy i of state b."""
+    return {k: v[:, None].expand(v.shape[0], n, *v.shape[1:]).reshape(-1, *v.shape[1:]) for k, v in state.items()}
+
+
+def _rows(state):
+    """B states [B, ...] -> B states [1, ...], for the planners that plan one state at a time."""
+    return [{k: v[b:b + 1] for k, v in state.items()} for b in range(state["deter"].shape[0])]
 
 
 def _normal_log_prob(a, mean, std):
@@ -41,8 +47,8 @@ def _normal_log_prob(a, mean, std):
 
 
 def _draw(logits, generator):
-    """One index from Categorical(logits) [N], repeatable under a generator."""
-    return torch.multinomial(torch.softmax(logits, 0), 1, generator=generator).squeeze(0)
+    """One index per row from Categorical(logits) [B, N] -> [B], repeatable under a generator."""
+    return torch.multinomial(torch.softmax(logits, -1), 1, generator=generator).squeeze(-1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -58,7 +64,8 @@ class SMCPlanner:
 
     @torch.no_grad()
     def act(self, state, generator=None):
-        """Algorithm 1, lines 22-32: state (the posterior s_t, [1, ...]) -> (action [D], info).
+        """Algorithm 1, lines 22-32, for B states at once: state (the posteriors s_t, [B, ...]) ->
+        (actions [B, D], info). For each state b on its own:
 
             line 22-24   N_p particles at s_t, each with its prompt u_n ~ pi_phi1(s_t) (fixed over the
                          horizon) and log w_n = 0 (w_n = 1)
@@ -67,42 +74,44 @@ class SMCPlanner:
                          (smc_log_weights on that one step), then s_n <- s_n'
             line 31-32   n ~ Categorical(logits = log w), the action = particle n's first action
 
+        The B * N_p particles are one batch: row b * N_p + n is particle n of state b (_repeat).
         Option (Section 4.5): cfg.smc_loglik adds log pi_phi2(a | s, u) to log w at each step. The
-        solution defines `log_w` [N_p], `n` (the drawn particle), `u_units` and `probs` (None without
-        prompts): the info below reads them. All randomness from `generator`.
+        solution defines `log_w` [B, N_p], `n` [B] (the drawn particles), `u_units` and `probs`
+        ([B * N_p, U]; None without prompts): the info below reads them. All randomness from `generator`.
         """
         wm, agent, cfg = self.wm, self.agent, self.cfg
-        N_p, L = cfg.n_p, cfg.plan_horizon
+        N_p, L, B = cfg.n_p, cfg.plan_horizon, state["deter"].shape[0]
         # BEGIN ASSIGNMENT smc_planning
-        s = _repeat(state, N_p)                                     # line 23: all particles start at s_t
-        feat = wm.rssm.feat(s)                                      # [N_p, F]
+        s = _repeat(state, N_p)                                     # line 23: the particles start at s_t
+        feat = wm.rssm.feat(s)                                      # [B * N_p, F]
         u, u_units, probs = agent.sample_prompts(feat, generator)   # line 22: u_n, fixed over the horizon
-        value = agent.value(feat)                                   # v(s_t) [N_p]
-        log_w = torch.zeros(N_p, device=feat.device)                # line 24: w_n = 1
+        value = agent.value(feat)                                   # v(s_t) [B * N_p]
+        log_w = torch.zeros(B * N_p, device=feat.device)            # line 24: w_n = 1
         first_action = None
         for h in range(L):                                          # line 25
             mean, std = agent.policy(feat, u)                       # line 26: a ~ pi_phi2(s, u_n)
-            a = sample_action(mean, std, generator)                 # [N_p, D]
+            a = sample_action(mean, std, generator)                 # [B * N_p, D]
             if first_action is None:
                 first_action = a
             s = wm.rssm.imagine_step(s, a, generator)               # line 27: s' ~ p(s' | s, a)
             feat = wm.rssm.feat(s)
             reward, next_value = wm.reward.mean(feat), agent.value(feat)
             # lines 28-29: log w += A = r + gamma v(s') - v(s): Eq. 6 over a horizon of one step
-            step_rewards = reward[None]                              # [1, N_p]: r_h
-            step_values = torch.stack([value, next_value])           # [2, N_p]: v(s_h), v(s_{h+1})
+            step_rewards = reward[None]                              # [1, B * N_p]: r_h
+            step_values = torch.stack([value, next_value])           # [2, B * N_p]: v(s_h), v(s_{h+1})
             log_w = log_w + smc_log_weights(step_rewards, step_values, cfg.gamma)
             if cfg.smc_loglik:   # option: the control-as-inference term the paper leaves out (Sec. 4.5)
                 log_w = log_w + _normal_log_prob(a, mean, std)
             value = next_value
-        n = _draw(log_w, generator)                                 # line 31: tau_n ~ Categorical(w)
-        action = first_action[n]                                    # line 32: its first action
+        log_w = log_w.view(B, N_p)
+        n = _draw(log_w, generator)                                 # line 31: tau_n ~ Categorical(w), per state
+        action = first_action.view(B, N_p, -1)[torch.arange(B, device=n.device), n]  # line 32: its first action [B, D]
         # END ASSIGNMENT smc_planning
-        w = torch.softmax(log_w, 0)
-        info = {"log_weights": log_w, "index": n, "ess": 1.0 / (w ** 2).sum()}
+        w = torch.softmax(log_w, -1)
+        info = {"log_weights": log_w, "index": n, "ess": 1.0 / (w ** 2).sum(-1)}
         if u_units is not None:
-            info["prompt"] = u_units[n]                             # chosen prompt over control units [U]
-            info["probs"] = probs[0]                                # pi_phi1(s_t) Bernoulli probabilities [U]
+            info["prompt"] = u_units.view(B, N_p, -1)[torch.arange(B, device=n.device), n]   # chosen prompts over control units [B, U]
+            info["probs"] = probs.view(B, N_p, -1)[:, 0]                    # pi_phi1(s_t) Bernoulli probabilities [B, U]
         return action, info
 
 
@@ -117,11 +126,11 @@ class PolicyPlanner:
 
     @torch.no_grad()
     def act(self, state, generator=None):
-        feat = self.wm.rssm.feat(state)                            # [1, F]
+        feat = self.wm.rssm.feat(state)                            # [B, F]
         u, u_units, probs = self.agent.sample_prompts(feat, generator)
         mean, std = self.agent.policy(feat, u)
-        action = sample_action(mean, std, generator)[0]
-        info = {} if u_units is None else {"prompt": u_units[0], "probs": probs[0]}
+        action = sample_action(mean, std, generator)               # [B, D]
+        info = {} if u_units is None else {"prompt": u_units, "probs": probs}
         return action, info
 
 
@@ -158,6 +167,12 @@ class CEMPlanner:
 
     @torch.no_grad()
     def act(self, state, generator=None):
+        """B states [B, ...] -> (actions [B, D], info), one search per state (one after another)."""
+        plans = [self.plan(row, generator) for row in _rows(state)]
+        return torch.stack([a for a, _ in plans]), {"std": torch.stack([info["std"] for _, info in plans])}
+
+    def plan(self, state, generator=None):
+        """One state [1, ...] -> (action [D], info)."""
         cfg, dev = self.cfg, state["deter"].device
         L, D = cfg.plan_horizon, self.agent.action_dim
         mean, std = torch.zeros(L, D, device=dev), torch.ones(L, D, device=dev)
@@ -176,13 +191,20 @@ class MPPIPlanner:
 
     def __init__(self, wm, agent, cfg):
         self.wm, self.agent, self.cfg = wm, agent, cfg
-        self.prev_mean = None
+        self.prev_means = {}
 
     def reset(self):
-        self.prev_mean = None   # a new episode: no plan to warm-start from
+        self.prev_means = {}   # new episodes: no plan to warm-start from
 
     @torch.no_grad()
     def act(self, state, generator=None):
+        """B states [B, ...] -> (actions [B, D], info), one search per state (one after another), each
+        warm-started from the last plan of its own row (its own episode)."""
+        plans = [self.plan(row, b, generator) for b, row in enumerate(_rows(state))]
+        return torch.stack([a for a, _ in plans]), {"std": torch.stack([info["std"] for _, info in plans])}
+
+    def plan(self, state, row=0, generator=None):
+        """One state [1, ...] of episode `row` -> (action [D], info)."""
         cfg, wm, agent, dev = self.cfg, self.wm, self.agent, state["deter"].device
         L, D = cfg.mppi_horizon, agent.action_dim
         iters = cfg.mppi_iters + (2 if D >= 20 else 0)
@@ -196,8 +218,8 @@ class MPPIPlanner:
             pi_actions[h] = sample_action(*agent.policy(feat, u), generator).clamp(-1, 1)
             s = wm.rssm.imagine_step(s, pi_actions[h], generator)
         mean = torch.zeros(L, D, device=dev)
-        if self.prev_mean is not None:                                             # warm start, shifted
-            mean[:-1] = self.prev_mean[1:]
+        if row in self.prev_means:                                                 # warm start, shifted
+            mean[:-1] = self.prev_means[row][1:]
         std = torch.full((L, D), 2.0, device=dev)
         actions = torch.empty(L, N, D, device=dev)
         actions[:, :P] = pi_actions
@@ -210,7 +232,7 @@ class MPPIPlanner:
             score = score / score.sum()                                            # [E]
             mean = (score[None, :, None] * elites).sum(1)                          # [L, D]
             std = ((score[None, :, None] * (elites - mean[:, None]) ** 2).sum(1)).sqrt().clamp(0.05, 2.0)
-        self.prev_mean = mean
+        self.prev_means[row] = mean
         # NOTE (not in the paper): TD-MPC2 adds std[0] * noise to this action while training; we return the
         # drawn elite's first action as it is, for collection and evaluation alike.
         pick = torch.multinomial(score, 1, generator=generator).squeeze(0)        # one elite, by its weight

@@ -64,26 +64,28 @@ def parse_args(argv=None):
 # =============================================================================================
 
 class Acting:
-    """Keeps the online posterior s_t ~ q(o_t) (line 21) and asks the planner for a_t (lines 22-32)."""
+    """Keeps the online posteriors s_t ~ q(o_t) (line 21) of n episodes run side by side (n = 1 while
+    collecting, the evaluation episodes in an evaluation) and asks the planner for their a_t (lines 22-32)."""
 
-    def __init__(self, wm, planner, action_dim, device):
-        self.wm, self.planner, self.action_dim, self.device = wm, planner, action_dim, device
+    def __init__(self, wm, planner, action_dim, device, n=1):
+        self.wm, self.planner, self.action_dim, self.device, self.n = wm, planner, action_dim, device, n
         self.reset()
 
     def reset(self):
-        self.state, self.prev_action = None, torch.zeros(1, self.action_dim, device=self.device)
+        self.state, self.prev_action = None, torch.zeros(self.n, self.action_dim, device=self.device)
         self.planner.reset()
 
     @torch.inference_mode()
     def __call__(self, obs, generator):
-        is_first = torch.tensor([self.state is None], device=self.device)
-        state = self.wm.rssm.initial(1) if self.state is None else self.state
-        embed = self.wm.embed(obs[None].to(self.device))                         # [1, E]
+        """obs [n, ...] -> (actions [n, A] on the CPU, info of [n]-leading tensors)."""
+        is_first = torch.full((self.n,), self.state is None, device=self.device)
+        state = self.wm.rssm.initial(self.n) if self.state is None else self.state
+        embed = self.wm.embed(obs.to(self.device))                                # [n, E]
         self.state, _ = self.wm.rssm.obs_step(state, self.prev_action, embed, is_first, generator)
-        action, info = self.planner.act(self.state, generator)                   # [A]
-        # diagnostics: the critic's value at the real state, for the value-calibration plot
-        info["value"] = self.planner.agent.value(self.wm.rssm.feat(self.state))[0].item()
-        self.prev_action = action[None]
+        action, info = self.planner.act(self.state, generator)                   # [n, A]
+        # diagnostics: the critic's value at the real states, for the value-calibration plot
+        info["value"] = self.planner.agent.value(self.wm.rssm.feat(self.state))  # [n]
+        self.prev_action = action
         return action.cpu(), info
 
 
@@ -137,8 +139,9 @@ class EpisodeRecorder:
                 "is_first": torch.tensor(r["is_first"]), "cont": torch.tensor(r["cont"], dtype=torch.float32)}
 
 
-def evaluate(env, acting, episodes, generator, record=False, video_size=64):
-    """Run `episodes` full episodes with the planner (Algorithm 1 uses it for evaluation too).
+def evaluate(env, acting, generator, record=False, video_size=64):
+    """Run one episode on each of the VecEnv's envs, side by side, with the planner (Algorithm 1 uses it
+    for evaluation too): one batched plan for all of them per decision (acting has n = env.n).
 
     With record=True, the first episode also keeps the preference probabilities and the chosen
     prompt at every step (for Fig. 7, 8, 15 analogues) and the rendered frames (for the video).
@@ -146,25 +149,28 @@ def evaluate(env, acting, episodes, generator, record=False, video_size=64):
     whether the task called its goal solved at the episode's last step. trace["ess"] holds SMC's
     effective sample size at every decision of every episode (empty for the other planners).
     """
-    returns, trace = [], {"probs": [], "prompt": [], "frames": [], "success": [], "ess": []}
-    for i in range(episodes):
-        obs, done, ret = env.reset(), False, 0.0
-        acting.reset()
-        while not done:
-            action, info = acting(obs, generator)
-            if "ess" in info:
-                trace["ess"].append(info["ess"].item())
-            if record and i == 0:
-                if "probs" in info:
-                    trace["probs"].append(info["probs"].cpu())
-                    trace["prompt"].append(info["prompt"].cpu())
-                trace["frames"].append(env.render(video_size))
-            obs, reward, done, env_info = env.step(action)
-            ret += reward
-        returns.append(ret)
+    trace = {"probs": [], "prompt": [], "frames": [], "success": [], "ess": []}
+    obs, acting_done = env.reset(), torch.zeros(env.n, dtype=torch.bool)
+    returns, last_info = torch.zeros(env.n, dtype=torch.float64), [{} for _ in range(env.n)]
+    acting.reset()
+    while not acting_done.all():
+        action, info = acting(obs, generator)
+        if "ess" in info:
+            trace["ess"] += info["ess"][~acting_done.to(info["ess"].device)].tolist()
+        if record and not acting_done[0]:
+            if "probs" in info:
+                trace["probs"].append(info["probs"][0].cpu())
+                trace["prompt"].append(info["prompt"][0].cpu())
+            trace["frames"].append(env.envs[0].render(video_size))
+        obs, reward, done, infos = env.step(action)
+        returns += reward.double()
+        for i in torch.nonzero(done & ~acting_done).flatten().tolist():
+            last_info[i] = infos[i]
+        acting_done = done
+    for env_info in last_info:
         if "success" in env_info:  # MyoSuite: did the task report its goal solved at the last step?
             trace["success"].append(env_info["success"])
-    return returns, trace
+    return returns.tolist(), trace
 
 
 # =============================================================================================
@@ -240,8 +246,13 @@ def make_plots(logdir, unit_names, trace=None):
     logdir = Path(logdir)
     rows = read_metrics(logdir / "metrics.jsonl")
     curve = lambda key: ([r["env_steps"] for r in rows if key in r], [r[key] for r in rows if key in r])
-    plots.line_plot({"train episode": curve("episode_return"), "eval (planner)": curve("eval_return_mean")},
-                    "Episode return", "env frames", "return", logdir / "plots" / "learning_curve.png")
+    evals = [r for r in rows if "eval_return_mean" in r]
+    eval_name = f"eval (planner, mean +- std of {len(evals[-1]['eval_returns'])} episodes)" if evals else "eval (planner)"
+    band = ([r["env_steps"] for r in evals], [r["eval_return_mean"] - r["eval_return_std"] for r in evals],
+            [r["eval_return_mean"] + r["eval_return_std"] for r in evals])
+    plots.line_plot({"train episode": curve("episode_return"), eval_name: curve("eval_return_mean")},
+                    "Episode return", "env frames", "return", logdir / "plots" / "learning_curve.png",
+                    bands={eval_name: band})
     plots.line_plot({k: curve(k) for k in ("wm_recon", "wm_reward_nll", "wm_kl", "wm_loss")},
                     "World-model losses", "env frames", "loss", logdir / "plots" / "losses.png")
     # Is the critic learning? Its value at the real states the agent acted from, against the
@@ -461,8 +472,9 @@ def train(cfg, resume=False):
             # ---- lines 20-33: act (random actions during the prefill) ----
             value = ess = None
             if prefill_over:
-                action, act_info = acting(obs, generators["act"])
-                value, ess = act_info["value"], (act_info["ess"].item() if "ess" in act_info else None)
+                action, act_info = acting(obs[None], generators["act"])
+                action, value = action[0], act_info["value"][0].item()
+                ess = act_info["ess"][0].item() if "ess" in act_info else None
             else:
                 action = torch.rand(env.action_dim, generator=generators["cpu"]) * 2 - 1
             obs, reward, done, info = env.step(action)
@@ -535,8 +547,10 @@ def train(cfg, resume=False):
         raise SystemExit(1)
 
 
-# Evaluation episodes run on their own env, seeded apart from the training env's (seed * 100_003 + episode).
-EVAL_SEED_OFFSET = 10_000
+def eval_seeds(seed, n):
+    """The env seeds of a run's n evaluation episodes, one env each, apart from the training envs' seeds
+    (seed * 100_003 + episode): seed + 10_000 * (i + 1) for episode i, the same at every evaluation."""
+    return [seed + 10_000 * (i + 1) for i in range(n)]
 
 
 def eval_generator(cfg):
@@ -555,10 +569,11 @@ def run_eval(cfg, wm, agent, record=False):
     every time: comparable)."""
     import envs
     from planner import make_planner
-    env = envs.make_env(cfg.task, seed=cfg.seed + EVAL_SEED_OFFSET, **env_options(cfg))
-    acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device))
+    n = max(cfg.eval_episodes, 1)
+    env = envs.make_vec_env(cfg.task, eval_seeds(cfg.seed, n), **env_options(cfg))
+    acting = Acting(wm, make_planner(cfg, wm, agent), env.action_dim, torch.device(cfg.device), n=n)
     try:
-        returns, trace = evaluate(env, acting, max(cfg.eval_episodes, 1), eval_generator(cfg), record=record)
+        returns, trace = evaluate(env, acting, eval_generator(cfg), record=record)
     finally:
         env.close()  # frees the simulator and its rendering contexts
     out = {"eval_return_mean": statistics.fmean(returns), "eval_return_std": statistics.pstdev(returns),

@@ -410,7 +410,7 @@ def test_smcrank_records_every_particles_actions():
     finally:
         planner.sample_action = recorder.fn
     assert len(recorder.calls) == 3 and all(a.shape == (6, env.action_dim) for a in recorder.calls)
-    assert torch.equal(action, recorder.calls[0][info["index"]])
+    assert torch.equal(action[0], recorder.calls[0][info["index"][0]])
 
 
 def test_smcrank_records_the_values_and_rewards_that_make_smcs_log_weights():
@@ -431,7 +431,7 @@ def test_smcrank_records_the_values_and_rewards_that_make_smcs_log_weights():
     assert len(values.calls) == 4 and len(rewards.calls) == 3
     assert all(v.shape == (6,) for v in values.calls + rewards.calls)
     got = planner.smc_log_weights(torch.stack(rewards.calls), torch.stack(values.calls), cfg.gamma)
-    torch.testing.assert_close(got, info["log_weights"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(got, info["log_weights"][0], rtol=0, atol=1e-5)
     del agent.value, wm.reward.mean
     assert not isinstance(agent.value, diagnose._Recorder)
 

@@ -459,3 +459,50 @@ def test_myo_unstable_simulation_is_a_truncation_not_a_terminal():
     _, _, _, info = env.step(torch.zeros(39))
     assert not info["physics_error"]
     env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# VecEnv: N envs stepped as one batch (the evaluation episodes run side by side)
+# ---------------------------------------------------------------------------------------------
+
+def test_vec_env_steps_each_env_as_it_would_step_alone():
+    """Row i of a VecEnv's observations and rewards is env i stepped alone with row i of the actions."""
+    seeds, g = [3, 4], torch.Generator().manual_seed(0)
+    vec = envs.make_vec_env("walker_walk", seeds)
+    alone = [envs.make_env("walker_walk", seed=s) for s in seeds]
+    obs = vec.reset()
+    assert obs.shape == (2, *alone[0].obs_shape) and vec.action_dim == alone[0].action_dim
+    assert all(torch.equal(obs[i], e.reset()) for i, e in enumerate(alone))
+    assert not torch.equal(obs[0], obs[1])                       # the seeds differ
+    for _ in range(5):
+        actions = torch.rand(2, vec.action_dim, generator=g) * 2 - 1
+        obs, reward, done, infos = vec.step(actions)
+        assert reward.dtype == torch.float64 and done.dtype == torch.bool
+        for i, e in enumerate(alone):
+            o, r, d, info = e.step(actions[i])
+            assert torch.equal(obs[i], o) and reward[i].item() == r and bool(done[i]) == d and infos[i] == info
+
+
+def test_vec_env_leaves_an_ended_episode_alone_until_reset():
+    """An env whose episode has ended is not stepped again: its last observation, reward 0, done True;
+    the others go on. reset() starts all of them again."""
+    vec = envs.VecEnv([envs.make_env("cartpole_balance", max_frames=4), envs.make_env("cartpole_balance", max_frames=8)])
+    vec.reset()
+    for _ in range(2):
+        obs, reward, done, _ = vec.step(torch.zeros(2, 1))
+    assert done.tolist() == [True, False]
+    last = obs[0].clone()
+    obs, reward, done, infos = vec.step(torch.ones(2, 1))       # env 0 is over: not stepped (no error)
+    assert torch.equal(obs[0], last) and reward[0].item() == 0.0 and infos[0] == {} and done.tolist() == [True, False]
+    obs, reward, done, _ = vec.step(torch.ones(2, 1))
+    assert done.tolist() == [True, True] and reward[1].item() > 0
+    assert vec.reset().shape == (2, 5) and not vec.step(torch.zeros(2, 1))[2].any()
+
+
+def test_vec_env_rejects_actions_of_the_wrong_shape():
+    vec = envs.make_vec_env("cartpole_balance", [0, 1])
+    vec.reset()
+    with pytest.raises(ValueError, match=r"\(2, 1\)"):
+        vec.step(torch.zeros(1))
+    with pytest.raises(ValueError, match="at least one"):
+        envs.VecEnv([])

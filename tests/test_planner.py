@@ -113,11 +113,12 @@ def toy_value(feat):
     return 0.5 * feat[..., 0] - 0.3 * feat[..., 1] + 0.1 * feat[..., 2]
 
 
-def toy_log_weight(u, L):
-    """The known log-weight of a particle with prompt u (python floats): s_0 = (0, 0, 0), s_h = (u, h)."""
+def toy_log_weight(u, L, s0=(0.0, 0.0, 0.0)):
+    """The known log-weight of a particle with prompt u (python floats) from s_0 = (a, step):
+    s_h = (u, step + h)."""
     r = lambda s: C[0] * s[0] + C[1] * s[1]
     v = lambda s: 0.5 * s[0] - 0.3 * s[1] + 0.1 * s[2]
-    states = [(0.0, 0.0, 0.0)] + [(u[0], u[1], float(h)) for h in range(1, L + 1)]
+    states = [s0] + [(u[0], u[1], s0[2] + h) for h in range(1, L + 1)]
     return sum(r(states[h + 1]) + GAMMA * v(states[h + 1]) - v(states[h]) for h in range(L))
 
 
@@ -178,12 +179,32 @@ def test_smc_toy_log_weights_and_first_action():
     wm, agent, cfg = smc_toy(fixed_prompts)
     action, info = SMCPlanner(wm, agent, cfg).act(state0(D2), torch.Generator().manual_seed(0))
     want = [toy_log_weight(u, cfg.plan_horizon) for u in PROMPTS.tolist()]
-    torch.testing.assert_close(info["log_weights"], torch.tensor(want), rtol=0, atol=2e-3)
+    torch.testing.assert_close(info["log_weights"], torch.tensor([want]), rtol=0, atol=2e-3)
     n = int(info["index"])
-    assert torch.equal(info["prompt"], PROMPTS[n])
-    torch.testing.assert_close(action, PROMPTS[n], rtol=0, atol=1e-3)   # the chosen particle's first action
-    torch.testing.assert_close(action, wm.rssm.actions[0][n])           # ... exactly the one it executed first
-    assert action.shape == (D2,)
+    assert torch.equal(info["prompt"][0], PROMPTS[n])
+    torch.testing.assert_close(action[0], PROMPTS[n], rtol=0, atol=1e-3)   # the chosen particle's first action
+    torch.testing.assert_close(action[0], wm.rssm.actions[0][n])           # ... exactly the one it executed first
+    assert action.shape == (1, D2)
+
+
+@pytest.mark.smc_planning
+def test_smc_plans_a_batch_of_states_each_on_its_own():
+    """B = 3 states in one call (the evaluation episodes run side by side): row b of the log-weights holds
+    the known Eq. 6 sums of the N_p particles that start at state b (and only those: the states differ),
+    and row b's action is the first action of row b's drawn particle."""
+    wm, agent, cfg = smc_toy(lambda N, g=None: PROMPTS.repeat(N // len(PROMPTS), 1))
+    starts = [(0.0, 0.0, 0.0), (1.0, 0.0, 5.0), (0.0, 1.0, 20.0)]            # (last action, step) per state
+    state = {"deter": torch.tensor(starts)}
+    action, info = SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))
+    assert action.shape == (3, D2) and info["log_weights"].shape == (3, cfg.n_p) and info["ess"].shape == (3,)
+    for b, s0 in enumerate(starts):
+        want = [toy_log_weight(u, cfg.plan_horizon, s0) for u in PROMPTS.tolist()]
+        torch.testing.assert_close(info["log_weights"][b], torch.tensor(want), rtol=0, atol=2e-3)
+        n = int(info["index"][b])
+        assert torch.equal(info["prompt"][b], PROMPTS[n])
+        torch.testing.assert_close(action[b], wm.rssm.actions[0].view(3, cfg.n_p, D2)[b, n])
+    # particle n of state b starts at state b
+    assert torch.equal(agent.policy_calls[0][0], state["deter"].repeat_interleave(cfg.n_p, 0))
 
 
 @pytest.mark.smc_planning
@@ -239,7 +260,7 @@ def test_smc_best_prompt_frequency_random_prompts():
         p_best = sum(pn for pn, u in zip(p, u_all) if tuple(u) == best)
         expected += p_best
         var += p_best * (1 - p_best)
-        hits += int(tuple(info["prompt"].tolist()) == best)
+        hits += int(tuple(info["prompt"][0].tolist()) == best)
     assert abs(hits - expected) < 4 * math.sqrt(var) + 1, (hits / M, expected / M)
     assert hits / M > 0.35   # far above 0.25, the chance that a particle holds the best prompt
 
@@ -270,7 +291,7 @@ def test_smc_loglik_option_adds_policy_log_likelihood():
                 m, s, a = 0.2 * u[n, d].item() - 0.1, 0.3, actions[h][n, d].item()
                 total += -0.5 * ((a - m) / s) ** 2 - math.log(s) - 0.5 * math.log(2 * math.pi)
         extra.append(total)
-    torch.testing.assert_close(logws[1] - logws[0], torch.tensor(extra), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(logws[1] - logws[0], torch.tensor([extra]), rtol=1e-4, atol=1e-4)
 
 
 # ==============================================================================================
@@ -314,8 +335,8 @@ def test_cem_finds_the_best_first_action():
     wm, agent = seq_toy()
     cfg = cfg_with(plan_horizon=3, gamma=0.99)
     action, info = CEMPlanner(wm, agent, cfg).act(state0(D3), torch.Generator().manual_seed(0))
-    assert action.shape == (D3,)
-    assert (action - A_STAR[0]).abs().max() < 0.05, action                # not a*_1 or a*_2
+    assert action.shape == (1, D3)
+    assert (action[0] - A_STAR[0]).abs().max() < 0.05, action             # not a*_1 or a*_2
     assert info["std"].item() < 0.1
 
 
@@ -325,14 +346,14 @@ def test_mppi_finds_the_best_first_action_and_warm_starts():
     plan = MPPIPlanner(wm, agent, cfg)
     gen = torch.Generator().manual_seed(0)
     action, info = plan.act(state0(D3), gen)
-    assert action.shape == (D3,)
-    assert (action - A_STAR[0]).abs().max() < 0.2, action                 # one elite, drawn by its weight
-    assert plan.prev_mean.shape == (3, D3)
-    assert (plan.prev_mean[0] - A_STAR[0]).abs().max() < 0.05, plan.prev_mean
+    assert action.shape == (1, D3)
+    assert (action[0] - A_STAR[0]).abs().max() < 0.2, action              # one elite, drawn by its weight
+    assert plan.prev_means[0].shape == (3, D3)
+    assert (plan.prev_means[0][0] - A_STAR[0]).abs().max() < 0.05, plan.prev_means
     action2, _ = plan.act(state0(D3), gen)                              # warm-started from the shifted plan
-    assert (action2 - A_STAR[0]).abs().max() < 0.2, action2
+    assert (action2[0] - A_STAR[0]).abs().max() < 0.2, action2
     plan.reset()
-    assert plan.prev_mean is None
+    assert plan.prev_means == {}
 
 
 # ==============================================================================================
@@ -387,14 +408,14 @@ def test_smc_real_models_info_shapes_and_determinism(options):
     assert isinstance(plan, SMCPlanner)
     (action, info), again = act_twice(plan, state)
     assert_same((action, info), again)
-    assert action.shape == (ACTION_DIM,)
+    assert action.shape == (1, ACTION_DIM)
     assert action.abs().max() <= 1.0 and torch.isfinite(action).all()
-    assert info["log_weights"].shape == (cfg.n_p,) and torch.isfinite(info["log_weights"]).all()
-    assert 0 <= int(info["index"]) < cfg.n_p
-    assert 1.0 - 1e-4 <= info["ess"].item() <= cfg.n_p + 1e-4
-    assert info["prompt"].shape == (len(UNITS),)
+    assert info["log_weights"].shape == (1, cfg.n_p) and torch.isfinite(info["log_weights"]).all()
+    assert info["index"].shape == (1,) and 0 <= int(info["index"]) < cfg.n_p
+    assert info["ess"].shape == (1,) and 1.0 - 1e-4 <= info["ess"].item() <= cfg.n_p + 1e-4
+    assert info["prompt"].shape == (1, len(UNITS))
     assert ((info["prompt"].round() == 0) | (info["prompt"].round() == 1)).all()
-    assert info["probs"].shape == (len(UNITS),)
+    assert info["probs"].shape == (1, len(UNITS))
     assert ((info["probs"] > 0) & (info["probs"] < 1)).all()
     # another seed gives another plan (the weights are not all equal, the draw is random)
     others = [plan.act(state, torch.Generator().manual_seed(s))[1]["log_weights"] for s in (12, 13)]
@@ -407,8 +428,8 @@ def test_smc_real_models_preference_off():
     prompt."""
     cfg, wm, agent, state = real_models(preference="off")
     action, info = SMCPlanner(wm, agent, cfg).act(state, torch.Generator().manual_seed(0))
-    assert action.shape == (ACTION_DIM,) and action.abs().max() <= 1.0
-    assert "prompt" not in info and info["log_weights"].shape == (cfg.n_p,)
+    assert action.shape == (1, ACTION_DIM) and action.abs().max() <= 1.0
+    assert "prompt" not in info and info["log_weights"].shape == (1, cfg.n_p)
 
 
 @pytest.mark.parametrize("name,cls", [("cem", CEMPlanner), ("mppi", MPPIPlanner), ("policy", PolicyPlanner)])
@@ -418,12 +439,12 @@ def test_baselines_real_models_shapes_and_determinism(name, cls):
     assert isinstance(plan, cls)
     (action, info), again = act_twice(plan, state)
     assert_same((action, info), again)
-    assert action.shape == (ACTION_DIM,)
+    assert action.shape == (1, ACTION_DIM)
     assert torch.isfinite(action).all() and action.abs().max() <= 1.0
     if name == "policy":
-        assert info["prompt"].shape == (len(UNITS),) and info["probs"].shape == (len(UNITS),)
+        assert info["prompt"].shape == (1, len(UNITS)) and info["probs"].shape == (1, len(UNITS))
     else:
-        assert info["std"].shape == () and info["std"].item() > 0
+        assert info["std"].shape == (1,) and info["std"].item() > 0
 
 
 def test_make_planner_rejects_unknown_name():

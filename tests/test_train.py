@@ -28,7 +28,7 @@ SMALL = ["--task", "cartpole_balance", "--deter", "32", "--hidden", "32", "--sto
          "--horizon", "4", "--n_p", "16", "--plan_horizon", "3", "--episode_frames", "100",
          "--train_ratio", "16", "--log_every", "100", "--eval_every", "200", "--cnn_depth", "4",
          "--cem_samples", "32", "--cem_elites", "8", "--cem_iters", "2", "--mppi_samples", "32",
-         "--mppi_policy_samples", "4", "--mppi_elites", "8", "--mppi_iters", "2"]
+         "--mppi_policy_samples", "4", "--mppi_elites", "8", "--mppi_iters", "2", "--eval_episodes", "2"]
 
 
 def run(tmp_path, *extra, name="run"):
@@ -72,7 +72,7 @@ def test_run_writes_every_output(finished_run):
     # (test_each_ablation_flag_runs checks it with SMC collecting)
     assert cfg.collect == "policy" and not any("smc_ess" in r for r in rows)
     evals = [r for r in rows if "eval_return_mean" in r]
-    assert evals and all("eval_return_std" in r for r in evals)
+    assert evals and all("eval_return_std" in r and len(r["eval_returns"]) == cfg.eval_episodes for r in evals)
     # SMC evaluates, and each evaluation logs its effective sample size: the median over its decisions,
     # between 1 (one particle takes all the weight) and N_p (a uniform draw)
     assert all(1.0 <= r["eval_smc_ess"] <= cfg.n_p for r in evals)
@@ -95,6 +95,38 @@ def test_run_writes_every_output(finished_run):
     video = cv2.VideoCapture(str(d / "videos" / "eval.mp4"))
     n, (ok, frame) = int(video.get(cv2.CAP_PROP_FRAME_COUNT)), video.read()
     assert ok and n == 50 and frame.shape[0] == 256 and frame.shape[1] > 256   # frame + prompt panel
+
+
+def test_evaluation_runs_its_episodes_side_by_side_one_env_each():
+    """evaluate() runs one episode on each env of a VecEnv, all at once, asking for one batch of actions per
+    decision: each return is what its env gives alone for the same actions, also where the episodes end at
+    different times (the ended ones drop out). The evaluation envs are seeded apart, the same every time."""
+    import envs
+
+    class ZeroActing:   # stands in for Acting: the zero action for every row, and a record of the batch sizes
+        batches = []
+
+        def reset(self):
+            pass
+
+        def __call__(self, obs, generator):
+            self.batches.append(obs.shape[0])
+            return torch.zeros(obs.shape[0], 1), {}
+
+    seeds, frames = train.eval_seeds(0, 3), (20, 40, 60)
+    assert seeds == [10_000, 20_000, 30_000] and train.eval_seeds(1, 2) == [10_001, 20_001]
+    vec = envs.VecEnv([envs.make_env("cartpole_balance", seed=s, max_frames=m) for s, m in zip(seeds, frames)])
+    acting = ZeroActing()
+    returns, trace = train.evaluate(vec, acting, None)
+    assert set(acting.batches) == {3} and len(acting.batches) == 30     # the longest episode's 60 / 2 decisions
+    for seed, m, ret in zip(seeds, frames, returns):
+        env, total, done = envs.make_env("cartpole_balance", seed=seed, max_frames=m), 0.0, False
+        env.reset()
+        while not done:
+            _, reward, done, _ = env.step(torch.zeros(1))
+            total += reward
+        assert ret == total
+    assert len(set(returns)) == 3
 
 
 def test_updates_follow_train_ratio(finished_run):
