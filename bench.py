@@ -6,10 +6,12 @@
                                   # runs train.py for every (task, variant, seed), then tabulates and plots
     python bench.py sweep --sets defaults flat --tasks walker_stand --seeds 0 1 2 --steps 50000
                                   # runs train.py for every (flag set, task, seed), then tabulates final and AUC returns
-    python bench.py targets       # the results' headline table from the committed run logs: returns,
-                                  # FOCUS / flat ratios with their standard errors, the defaults' cells
+    python bench.py targets --rung 100000
+                                  # the rung table from the committed run logs (results/run_logs/rung/):
+                                  # FOCUS and flat on 10-episode evaluations at 100K (or 50K) frames, FOCUS / flat
+    python bench.py targets       # the 50K table of the sweep sets (3-episode finals), the defaults' cells
     python bench.py random --tasks cartpole_balance humanoid_stand
-                                  # return of uniform random actions on the evaluation seed (a baseline)
+                                  # return of uniform random actions on the evaluation seeds (a baseline)
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
 The models are untrained: the cost of a planning call or an update does not depend on the weights.
@@ -505,6 +507,8 @@ def ratio_with_error(top, bottom, paired=False):
 
 
 def bench_targets(args):
+    if args.rung:
+        return bench_rung(args)
     table = [f"`python bench.py targets --logs {args.logs}`: final returns of the 50K-frame runs in {args.logs}/sweep and alone "
              "(reacher_easy on 20 evaluation episodes where reacher_eval20/ has them), mean +- population std over "
              "seeds (the seeds in brackets); ratios +- their standard error (delta method, sample std; paired, seed by seed, "
@@ -552,6 +556,76 @@ def bench_targets(args):
             if finals[task, name]:
                 out[f"{task}/{key}"] = {"mean": round(statistics.fmean(finals[task, name].values()), 1),
                                         "seeds": list(finals[task, name])}
+    print("\n".join(table))
+    print(json.dumps(out))
+
+
+# The rungs: FOCUS and its flat variant at the tiny defaults, on 10-episode evaluations, from the run logs in
+# results/run_logs/rung/ (TASK-focus-sSEED.* and TASK-flat-sSEED.*, made by `python train.py --task TASK --steps
+# 100000 --seed SEED [--preference off]`). A run's evaluation at N frames is its rung-N cell: a 100K run's
+# evaluation at 50K is the 50K run of the same seed (evaluations draw nothing from what training draws).
+RUNG_TASKS = ("walker_stand", "cartpole_balance", "reacher_easy", "ball_in_cup_catch", "cheetah_run", "finger_spin")
+# DreamerV3's published proprio returns (danijar/dreamerv3 scores/, as quoted in the issues)
+PUBLISHED = {50_000: {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548, "ball_in_cup_catch": 523},
+             100_000: {"walker_stand": 767, "cartpole_balance": 840, "reacher_easy": 693, "ball_in_cup_catch": 730}}
+MIN_EVAL_EPISODES = 10
+
+
+def rung_cells(logs, task, variant, steps):
+    """{seed: (return, minutes)} of the rung: each run's evaluation at `steps` frames if it has at least
+    MIN_EVAL_EPISODES episodes, with the run's wall-clock minutes up to the end of that evaluation."""
+    import re
+    from pathlib import Path
+    from train import read_metrics
+    out = {}
+    for f in sorted(Path(logs, "rung").glob(f"{task}-{variant}-s*.metrics.jsonl")):
+        seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
+        row = next((r for r in read_metrics(f) if r.get("env_steps") == steps and "eval_returns" in r), None)
+        if row is not None and len(row["eval_returns"]) >= MIN_EVAL_EPISODES:
+            out[seed] = (row["eval_return_mean"], row["wall_s"] / 60)
+    return dict(sorted(out.items()))
+
+
+def bench_rung(args):
+    """`bench.py targets --rung N`: the rung-N table of FOCUS and flat, with the random policy and DreamerV3."""
+    from pathlib import Path
+    random_file = Path(args.logs, "rung", "random.json")   # `bench.py random --tasks ... --episodes 10` > it
+    random = json.loads(random_file.read_text().splitlines()[-1]) if random_file.exists() else {}
+    published = PUBLISHED.get(args.rung, {})
+    table = [f"`python bench.py targets --rung {args.rung}`: the evaluation return at {args.rung} env frames, each run's "
+             f"on {MIN_EVAL_EPISODES} episodes, mean +- population std over seeds (the seeds in brackets); FOCUS / flat "
+             "+- its standard error (delta method). Bold: flat at or above DreamerV3's published return, FOCUS / flat at "
+             "or above 0.95. Minutes: wall clock per run up to that evaluation (two runs side by side, one thread each, "
+             "unless the log says otherwise).", "",
+             "| task | FOCUS | flat (DreamerV3, same code) | FOCUS / flat | random policy | DreamerV3 published | "
+             "minutes per run (FOCUS / flat) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    out = {}
+    for task in args.tasks:
+        cells = {v: rung_cells(args.logs, task, v, args.rung) for v in ("focus", "flat")}
+        if not any(cells.values()):
+            continue
+        row, minutes = [task], []
+        for v in ("focus", "flat"):
+            xs = [x for x, _ in cells[v].values()]
+            cell = f"{mean_std(xs)} ({', '.join(map(str, cells[v]))})" if xs else "not run"
+            bold = v == "flat" and xs and statistics.fmean(xs) >= published.get(task, math.inf)
+            row.append(f"**{cell}**" if bold else cell)
+            minutes.append(f"{statistics.fmean(m for _, m in cells[v].values()):.0f}" if xs else "-")
+            if xs:
+                out[f"{task}/{v}"] = {"mean": round(statistics.fmean(xs), 1), "seeds": list(cells[v]),
+                                      "minutes": round(statistics.fmean(m for _, m in cells[v].values()), 1)}
+        a, b = ([x for x, _ in cells[v].values()] for v in ("focus", "flat"))
+        if len(a) >= 2 and len(b) >= 2:
+            r, se = ratio_with_error(a, b)
+            row.append(f"**{r:.2f} +- {se:.2f}**" if r >= 0.95 else f"{r:.2f} +- {se:.2f}")
+            out[f"{task}/focus/flat"] = {"ratio": round(r, 3), "se": round(se, 3)}
+        else:
+            row.append("")
+        rnd = random.get(task)
+        row.append(f"{rnd['mean']} +- {rnd['std']}" if rnd else "not measured")
+        row.append(f"about {published[task]}" if task in published else "not quoted")
+        row.append(" / ".join(minutes))
+        table.append("| " + " | ".join(row) + " |")
     print("\n".join(table))
     print(json.dumps(out))
 
@@ -694,14 +768,19 @@ def main(argv=None):
     p.add_argument("--table", default="", help="also write the table to this file")
     p.add_argument("--collect_only", action="store_true", help="only tabulate the runs that exist")
     p = sub.add_parser("targets", help="the results' headline table (returns, FOCUS / flat ratios) from committed run logs")
-    p.add_argument("--logs", default="results/run_logs", help="folder with sweep/, alone/ and reacher_eval20/")
-    p.add_argument("--tasks", nargs="+", default=list(TARGET_TASKS))
+    p.add_argument("--logs", default="results/run_logs", help="folder with sweep/, alone/, reacher_eval20/ and rung/")
+    p.add_argument("--tasks", nargs="+", default=None, help=f"default: {' '.join(TARGET_TASKS)}; with --rung: "
+                   f"{' '.join(RUNG_TASKS)}")
+    p.add_argument("--rung", type=int, default=0, help="the rung table at this many env frames (50000, 100000) from "
+                   "rung/, 10-episode evaluations; 0 = the 50K table of the sweep sets (3-episode finals)")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="only these seeds (default: every seed logged)")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--action_repeat", type=int, default=2)
     args = parser.parse_args(argv)
+    if args.command == "targets" and args.tasks is None:
+        args.tasks = list(RUNG_TASKS if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets}[args.command](args)
 

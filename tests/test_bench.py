@@ -215,6 +215,50 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     assert "Seeds 0, 2 only." in lines[0]
 
 
+def rung_log(logs, task, variant, seed, evals, episodes=10):
+    """A run log in logs/rung/: one evaluation row per {frames: (return, wall_s)}, each with `episodes` returns."""
+    d = logs / "rung"
+    d.mkdir(parents=True, exist_ok=True)
+    rows = [{"env_steps": 1_000, "wall_s": 5.0, "episode_return": 3.0}]
+    rows += [{"env_steps": f, "wall_s": w, "eval_return_mean": x, "eval_returns": [x] * episodes}
+             for f, (x, w) in evals.items()]
+    (d / f"{task}-{variant}-s{seed}.metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_targets_rung_table_reads_each_runs_evaluation_at_the_rung(tmp_path, capsys):
+    """bench.py targets --rung N: every run's evaluation at N frames (a 100K run's at 50K too) on >= 10 episodes,
+    FOCUS and flat, mean +- std over seeds, the ratio with its error, minutes per run to that evaluation, the
+    random policy from rung/random.json and DreamerV3's published return; evaluations on fewer episodes and
+    runs that did not reach N are left out."""
+    logs = tmp_path / "logs"
+    rung_log(logs, "walker_stand", "focus", 0, {50_000: (500.0, 1200.0), 100_000: (800.0, 2400.0)})
+    rung_log(logs, "walker_stand", "focus", 1, {50_000: (300.0, 1800.0), 100_000: (700.0, 3600.0)})
+    rung_log(logs, "walker_stand", "flat", 0, {50_000: (400.0, 1200.0), 100_000: (750.0, 2400.0)})
+    rung_log(logs, "walker_stand", "flat", 1, {50_000: (400.0, 1200.0), 100_000: (790.0, 2400.0)})
+    rung_log(logs, "walker_stand", "flat", 2, {50_000: (999.0, 1200.0)}, episodes=3)     # 3 episodes: left out
+    rung_log(logs, "ball_in_cup_catch", "focus", 0, {50_000: (900.0, 1500.0)})            # a 50K run: not at 100K
+    (logs / "rung" / "random.json").write_text("walker_stand: ...\n" + json.dumps({"walker_stand": {"mean": 130.9, "std": 15.5}}))
+    bench.main(["targets", "--logs", str(logs), "--rung", "100000"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_stand/focus"] == {"mean": 750.0, "seeds": [0, 1], "minutes": 50.0}
+    assert summary["walker_stand/flat"] == {"mean": 770.0, "seeds": [0, 1], "minutes": 40.0}
+    r, se = bench.ratio_with_error([800.0, 700.0], [750.0, 790.0])
+    assert summary["walker_stand/focus/flat"] == {"ratio": round(r, 3), "se": round(se, 3)}
+    assert not any(k.startswith("ball_in_cup_catch") for k in summary)
+    row = next(line for line in lines if line.startswith("| walker_stand |"))
+    # bold: flat at or above DreamerV3's 767 at 100K, FOCUS / flat at or above 0.95
+    assert row == (f"| walker_stand | 750.0 +- 50.0 (0, 1) | **770.0 +- 20.0 (0, 1)** | **{r:.2f} +- {se:.2f}** | "
+                   "130.9 +- 15.5 | about 767 | 50 / 40 |")
+    bench.main(["targets", "--logs", str(logs), "--rung", "50000"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_stand/flat"]["seeds"] == [0, 1] and summary["walker_stand/focus"]["mean"] == 400.0
+    assert summary["ball_in_cup_catch/focus"] == {"mean": 900.0, "seeds": [0], "minutes": 25.0}
+    row = next(line for line in lines if line.startswith("| ball_in_cup_catch |"))
+    assert row == "| ball_in_cup_catch | 900.0 (0) | not run |  | not measured | about 523 | 25 / - |"
+
+
 def test_targets_reports_the_defaults_cells_with_their_seeds(tmp_path, capsys):
     """bench.py targets' JSON line: <task>/defaults and <task>/flat_defaults are the cells of FOCUS and its flat
     variant at the defaults (the runs of FOCUS_DEFAULTS and FLAT_DEFAULTS), each its mean final return and the
