@@ -12,6 +12,7 @@
     python bench.py targets       # the 50K table of the sweep sets (3-episode finals), the defaults' cells
     python bench.py random --tasks cartpole_balance humanoid_stand
                                   # return of uniform random actions on the evaluation seeds (a baseline)
+    python bench.py fasttd3       # fasttd3.py: ms per critic / actor update and env transitions/s, both presets
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
 The models are untrained: the cost of a planning call or an update does not depend on the weights.
@@ -199,6 +200,52 @@ def bench_throughput(args):
     out["humanoid_smc_acting_fps"] = round(frames / (time.perf_counter() - t), 1)
     print(f"humanoid_walk env frames/s: random actions {out['humanoid_random_fps']}, "
           f"acting with SMC (tiny, no updates) {out['humanoid_smc_acting_fps']}")
+    print(json.dumps(out))
+
+
+# ----------------------------------------------------------------------------------------------
+# fasttd3: ms per update and env transitions per second of fasttd3.py's presets
+# ----------------------------------------------------------------------------------------------
+
+def bench_fasttd3(args):
+    """For each preset and both variants: ms per critic update and per actor update on a batch of the preset's
+    size (random data, untrained nets: the cost does not depend on the weights), and the env transitions per
+    second of stepping the preset's environments with random actions, in this process and one per process."""
+    import dataclasses as dc
+    import fasttd3
+    out = {}
+    env = envs.make_env(args.task)
+    obs_dim, D, units = env.obs_shape[0], env.action_dim, env.control_units
+    env.close()
+    print(f"{args.task}: {obs_dim} observations, {D} actions; device {args.device}, torch threads {torch.get_num_threads()}")
+    print(f"{'preset':>8} {'variant':>14} {'envs':>5} {'batch':>6} {'ms critic':>10} {'ms actor':>9} {'ms / vector step':>17}")
+    for preset in args.presets:
+        for pref in ("off", "on"):
+            cfg = dc.replace(fasttd3.TD3Config(**fasttd3.PRESETS[preset]), preference=pref, device=args.device)
+            torch.manual_seed(0)
+            agent = fasttd3.FastTD3(obs_dim, D, units, cfg).to(args.device)
+            B, g = cfg.batch_size, torch.Generator(device=args.device).manual_seed(0)
+            batch = {"obs": torch.randn(B, obs_dim, device=args.device), "next_obs": torch.randn(B, obs_dim, device=args.device),
+                     "action": torch.rand(B, D, device=args.device) * 2 - 1, "reward": torch.rand(B, device=args.device),
+                     "discount": torch.ones(B, device=args.device)}
+            sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
+            critic = median_ms(lambda: (agent.update_critic(batch, g), sync()), args.updates)
+            actor = median_ms(lambda: (agent.update_actor(batch, g), sync()), args.updates)
+            name = "FastTD3-FOCUS" if pref == "on" else "FastTD3"
+            step = cfg.num_updates * critic + cfg.num_updates / cfg.policy_frequency * actor
+            print(f"{preset:>8} {name:>14} {cfg.num_envs:>5} {B:>6} {critic:10.2f} {actor:9.2f} {step:17.1f}")
+            out[f"{preset}_{pref}_ms_critic"], out[f"{preset}_{pref}_ms_actor"] = round(critic, 2), round(actor, 2)
+    for preset in args.presets:
+        n = fasttd3.TD3Config(**fasttd3.PRESETS[preset]).num_envs
+        vec = envs.make_vec_env(args.task, list(range(n)), autoreset=True)
+        vec.reset()
+        t, steps = time.perf_counter(), max(1, args.env_transitions // n)
+        for _ in range(steps):
+            vec.step(torch.rand(n, D) * 2 - 1)
+        out[f"{preset}_env_transitions_per_s"] = round(steps * n / (time.perf_counter() - t), 1)
+        vec.close()
+        print(f"{preset}: {n} envs in this process, random actions: {out[f'{preset}_env_transitions_per_s']} transitions/s "
+              f"(action repeat 2: twice as many frames)")
     print(json.dumps(out))
 
 
@@ -745,6 +792,12 @@ def main(argv=None):
     p.add_argument("--sizes", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
     p.add_argument("--device", default="cpu")
     p.add_argument("--compile", action="store_true", help="with --compile (torch.compile of the world-model loss)")
+    p = sub.add_parser("fasttd3", help="fasttd3.py: ms per update and env transitions per second of its presets")
+    p.add_argument("--task", default="walker_walk")
+    p.add_argument("--presets", nargs="+", default=["cpu", "fasttd3"])
+    p.add_argument("--updates", type=int, default=10)
+    p.add_argument("--env_transitions", type=int, default=2000)
+    p.add_argument("--device", default="cpu")
     p = sub.add_parser("learn", help="learning runs over tasks x variants x seeds, then a results table")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--variants", nargs="+", default=["focus", "dreamer"], choices=sorted(VARIANTS))
@@ -782,7 +835,8 @@ def main(argv=None):
     if args.command == "targets" and args.tasks is None:
         args.tasks = list(RUNG_TASKS if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
-     "random": bench_random, "sweep": bench_sweep, "targets": bench_targets}[args.command](args)
+     "random": bench_random, "sweep": bench_sweep, "targets": bench_targets,
+     "fasttd3": bench_fasttd3}[args.command](args)
 
 
 if __name__ == "__main__":

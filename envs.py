@@ -312,12 +312,15 @@ class VecEnv:
     An env whose episode has ended is not stepped again until the next reset(): it reports its last
     observation, reward 0 and done True, and its row of `actions` is ignored. So N evaluation
     episodes run side by side even where some end early (a true terminal, a PhysicsError).
+    With autoreset=True (training, fasttd3.py) an env whose episode ends starts the next one at once:
+    its row of obs is the new episode's first observation, and infos[i]["final_obs"] the last
+    observation of the episode that ended.
     """
 
-    def __init__(self, envs):
+    def __init__(self, envs, autoreset=False):
         if not envs:
             raise ValueError("VecEnv needs at least one env")
-        self.envs = list(envs)
+        self.envs, self.autoreset = list(envs), autoreset
         first = self.envs[0]
         self.n, self.action_dim, self.obs_shape = len(self.envs), first.action_dim, first.obs_shape
         self.control_units, self.unit_names = first.control_units, first.unit_names
@@ -335,16 +338,20 @@ class VecEnv:
         for i, env in enumerate(self.envs):
             if not self._done[i]:
                 self._obs[i], reward[i], self._done[i], infos[i] = env.step(actions[i])
-        return torch.stack(self._obs), reward, torch.tensor(self._done), infos
+        done = torch.tensor(self._done)
+        if self.autoreset:
+            for i in torch.nonzero(done).flatten().tolist():
+                infos[i]["final_obs"], self._obs[i], self._done[i] = self._obs[i], self.envs[i].reset(), False
+        return torch.stack(self._obs), reward, done, infos
 
     def close(self):
         for env in self.envs:
             env.close()
 
 
-def make_vec_env(task, seeds, **kwargs):
+def make_vec_env(task, seeds, autoreset=False, **kwargs):
     """A VecEnv of len(seeds) copies of make_env(task, seed=s, **kwargs), one per seed."""
-    return VecEnv([make_env(task, seed=s, **kwargs) for s in seeds])
+    return VecEnv([make_env(task, seed=s, **kwargs) for s in seeds], autoreset)
 
 
 def _check_action(action, action_dim, task):

@@ -61,6 +61,8 @@ POINTERS = {
     "critic_loss": "Eq. 5, Section 3.3",
     "smc_log_weights": "Eq. 6, Section 3.4",
     "smc_planning": "Eq. 6 and Algorithm 1 lines 22-32, Section 3.4",
+    "c51_projection": "FastTD3's distributional critic (C51), Section 4.4 and Appendix C.5",
+    "td3_focus_actor_loss": "Eq. 3-4 on FastTD3's policy loss, Appendix C.5",
 }
 INSTRUCTOR_ONLY = {"make_assignment.py", "tests/test_assignments.py"}   # never copied, never scanned
 SKIP_DIRS = {"venv", "runs", "results", "logs", "__pycache__"}   # plus every hidden folder except .ci (CI script)

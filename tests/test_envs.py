@@ -506,3 +506,18 @@ def test_vec_env_rejects_actions_of_the_wrong_shape():
         vec.step(torch.zeros(1))
     with pytest.raises(ValueError, match="at least one"):
         envs.VecEnv([])
+
+
+def test_vec_env_autoreset_starts_the_next_episode_and_hands_over_the_last_observation():
+    vec = envs.VecEnv([envs.make_env("cartpole_balance", max_frames=4), envs.make_env("cartpole_balance", max_frames=6)],
+                      autoreset=True)
+    twin = envs.make_env("cartpole_balance", max_frames=4)
+    vec.reset(), twin.reset()
+    for t in range(2):
+        obs, _, done, infos = vec.step(torch.zeros(2, 1))
+        last, _, _, _ = twin.step(torch.zeros(1))
+    assert done.tolist() == [True, False]
+    assert torch.equal(infos[0]["final_obs"], last) and "final_obs" not in infos[1]
+    assert torch.equal(obs[0], twin.reset())                    # the next episode of env 0 has begun
+    obs, reward, done, _ = vec.step(torch.zeros(2, 1))          # ... and is stepped
+    assert done.tolist() == [False, True] and reward[0].item() > 0
