@@ -20,6 +20,11 @@ with no world model and no planning, so the comparison with FastTD3 isolates Eq.
 The prompt reaches pi_phi1 straight through (focus.straight_through_bernoulli), by the actor's input and by
 Eq. 3-4's indicators, as in focus.py.
 
+Left out of FastTD3 (younggyoseo/FastTD3), none of which its HumanoidBench defaults need: n-step returns
+(num_steps 1 there), bf16 autocast and torch.compile (speed on a GPU), the cosine learning-rate schedule and
+reward normalisation. The `fasttd3` preset is its published HumanoidBench setting; `steps` counts env frames
+over all environments, where FastTD3's total_timesteps counts vector steps.
+
 Sections: 1. config and presets; 2. the equations (C51 projection, clipped double-Q target, actor loss);
 3. networks; 4. replay and observation normalisation; 5. the learner; 6. the training loop, evaluation,
 checkpoints and pictures; 7. the command line.
@@ -59,7 +64,7 @@ class TD3Config:
     num_envs: int = field(default=16, metadata={"help": "environments stepped side by side"})
     batch_size: int = field(default=1024, metadata={"help": "transitions per update"})
     buffer_size: int = field(default=10_000, metadata={"help": "replay capacity per environment, in transitions"})
-    learning_starts: int = field(default=1_000, metadata={"help": "vector steps of exploration before the first update"})
+    learning_starts: int = field(default=10, metadata={"help": "vector steps collected before the first update"})
     num_updates: int = field(default=2, metadata={"help": "critic updates per vector step"})
     policy_frequency: int = field(default=2, metadata={"help": "an actor update every this many critic updates"})
     gamma: float = field(default=0.99, metadata={"help": "discount factor"})
@@ -91,10 +96,13 @@ class TD3Config:
 # `fasttd3`: FastTD3's published HumanoidBench hyperparameters (younggyoseo/FastTD3, hyperparams.py).
 PRESETS = {
     "cpu": {},
-    "fasttd3": dict(num_envs=128, batch_size=32_768, buffer_size=1024 * 50, learning_starts=10,
+    "fasttd3": dict(num_envs=128, batch_size=32_768, buffer_size=1024 * 50, action_repeat=1,
                     critic_hidden=1024, actor_hidden=512, pref_hidden=512, eval_every=100_000),
 }
 CHOICES = {"preference": ("on", "off")}
+# what a run's networks, replay and environments are built with: a --resume cannot change them
+RUN_SHAPE = {"task", "preference", "num_envs", "buffer_size", "critic_hidden", "actor_hidden", "pref_hidden",
+             "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed"}
 
 
 # =============================================================================================
@@ -145,9 +153,9 @@ def td3_focus_actor_loss(q, scale, div, cst, div_scale=1.0, cst_scale=1.0):
     scale []     S = max(1, P95 - P5) of those values (focus.ReturnNorm)
     div, cst []  L_div, L_cst of the N_c prompts, per prompt pair and action dimension (per_pair_and_dim)
 
-    NOTE (not in the paper): FastTD3's loss is -Q as it is. We divide it by S, as FOCUS's actor divides the
-    return (focus.actor_loss), so that L_div and L_cst weigh the same against it whatever the task's reward
-    scale. For vanilla FastTD3 (no L_div, L_cst) this only rescales the loss, which Adam all but undoes.
+    NOTE (not in the paper): FastTD3's loss is -Q as it is. For FastTD3-FOCUS we divide it by S, as FOCUS's
+    actor divides the return (focus.actor_loss), so that L_div and L_cst weigh the same against it whatever the
+    task's reward scale. Vanilla FastTD3 passes S = 1: its loss is FastTD3's own.
     """
     # BEGIN ASSIGNMENT td3_focus_actor_loss
     return (-q / scale).mean() + div_scale * div + cst_scale * cst
@@ -242,7 +250,12 @@ class TransitionReplay:
 
 
 class ObsNorm(nn.Module):
-    """Running mean and variance of every observation seen (batched Welford); x -> (x - mean) / (std + 1e-8)."""
+    """Running mean and variance of every observation the agent acted on (batched Welford);
+    x -> (x - mean) / (std + 0.01), FastTD3's epsilon (a near-constant sensor stays near 0, not huge).
+
+    NOTE (not in the paper): FastTD3 also updates the statistics with every replayed batch it normalises; we
+    update them with the observations of the environments only, and normalise a batch's obs and next obs
+    with the same statistics."""
 
     def __init__(self, dim):
         super().__init__()
@@ -259,7 +272,7 @@ class ObsNorm(nn.Module):
         self.count.copy_(total)
 
     def forward(self, x):
-        return (x - self.mean) / (self.var.sqrt() + 1e-8)
+        return (x - self.mean) / (self.var.sqrt() + 0.01)
 
 
 # =============================================================================================
@@ -353,11 +366,12 @@ class FastTD3(nn.Module):
             metrics.update(L_div=div.item(), L_cst=cst.item(), prompt_density=u_units.mean().item())
         else:
             div = cst = torch.zeros((), device=obs.device)
-        loss = td3_focus_actor_loss(q, self.retnorm.scale(), div, cst, cfg.div_scale, cfg.cst_scale)
+        scale = self.retnorm.scale() if self.focus else torch.ones((), device=obs.device)
+        loss = td3_focus_actor_loss(q, scale, div, cst, cfg.div_scale, cfg.cst_scale)
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_opt.step()
-        return {**metrics, "actor_loss": loss.item(), "q_actor": q.mean().item(), "return_scale": self.retnorm.scale().item()}
+        return {**metrics, "actor_loss": loss.item(), "q_actor": q.mean().item(), "return_scale": scale.item()}
 
 
 # =============================================================================================
@@ -453,11 +467,12 @@ def train(cfg, resume=False):
     from tqdm import tqdm
     from train import eval_generator
     logdir, device = Path(cfg.logdir), torch.device(cfg.device)
+    from train import read_metrics
     torch.manual_seed(cfg.seed)
-    env = envs.make_vec_env(cfg.task, [cfg.seed * 100_003 + i for i in range(cfg.num_envs)], autoreset=True,
-                            action_repeat=cfg.action_repeat, max_frames=cfg.episode_frames)
-    obs_dim, D = env.obs_shape[0], env.action_dim
-    agent = FastTD3(obs_dim, D, env.control_units, cfg).to(device)
+    probe = envs.make_env(cfg.task, action_repeat=cfg.action_repeat)       # sizes and control units
+    obs_dim, D, units, unit_names = probe.obs_shape[0], probe.action_dim, probe.control_units, probe.unit_names
+    probe.close()
+    agent = FastTD3(obs_dim, D, units, cfg).to(device)
     replay = TransitionReplay(cfg.num_envs, cfg.buffer_size, obs_dim, D)
     generators = {"cpu": torch.Generator().manual_seed(cfg.seed), "model": torch.Generator(device=device).manual_seed(cfg.seed + 1)}
     counters = {"env_steps": 0, "vector_steps": 0, "updates": 0, "episodes": 0, "wall_s": 0.0,
@@ -467,7 +482,13 @@ def train(cfg, resume=False):
     noise_std = draw_std(cfg.num_envs)
     if resume:
         counters, noise_std = load_checkpoint(logdir / "checkpoint.pt", agent, replay, generators)
+        # lines written after the checkpoint describe frames that will now be collected again
+        rows = [r for r in read_metrics(logdir / "metrics.jsonl") if r["env_steps"] <= counters["env_steps"]]
+        (logdir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         print(f"resumed {logdir} at {counters['env_steps']} env frames (fresh episodes)")
+    # env i is seeded by (seed, episodes so far, i): a resumed run goes on with fresh, reproducible episodes
+    env = envs.make_vec_env(cfg.task, [cfg.seed * 100_003 + counters["episodes"] + i for i in range(cfg.num_envs)],
+                            autoreset=True, action_repeat=cfg.action_repeat, max_frames=cfg.episode_frames)
     logdir.mkdir(parents=True, exist_ok=True)
     (logdir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True) + "\n")
     log = open(logdir / "metrics.jsonl", "a")
@@ -495,11 +516,10 @@ def train(cfg, resume=False):
     try:
         while counters["env_steps"] < cfg.steps:
             agent.norm.update(obs.to(device))
-            if counters["vector_steps"] < cfg.learning_starts:          # uniform random exploration first
-                action = torch.rand(cfg.num_envs, D, generator=generators["cpu"]) * 2 - 1
-            else:
-                action, _ = agent.act(obs.to(device), noise_std.to(device), generators["model"])
-                action = action.cpu()
+            # FastTD3 acts with its policy from the first step: its small output layer starts the actions near 0,
+            # so the noise explores. (The clipped action is what the env executes, and what the replay keeps.)
+            action, _ = agent.act(obs.to(device), noise_std.to(device), generators["model"])
+            action = action.cpu()
             next_obs, reward, done, infos = env.step(action)
             # the transition's next observation is the last one of an episode that just ended, not the reset's
             true_next = torch.stack([info.get("final_obs", o) for info, o in zip(infos, next_obs)])
@@ -525,15 +545,16 @@ def train(cfg, resume=False):
                     if not all(math.isfinite(v) for v in m.values()):
                         raise FloatingPointError(f"a loss became non-finite at {counters['env_steps']} frames: {m}")
                     recent.append(m)
+            # the next line and evaluation at the next multiple of their interval (a vector step may span several)
             if counters["env_steps"] >= counters["next_log"]:
                 write()
-                counters["next_log"] += cfg.log_every
+                counters["next_log"] = (counters["env_steps"] // cfg.log_every + 1) * cfg.log_every
             if cfg.eval_episodes and counters["env_steps"] >= counters["next_eval"] and counters["env_steps"] < cfg.steps:
                 rets, _ = evaluate(agent, cfg, eval_generator(cfg))
                 write({"eval_return_mean": statistics.fmean(rets), "eval_return_std": statistics.pstdev(rets),
                        "eval_returns": rets})
                 bar.write(f"[{counters['env_steps']} frames] eval return {statistics.fmean(rets):.1f}")
-                counters["next_eval"] += cfg.eval_every
+                counters["next_eval"] = (counters["env_steps"] // cfg.eval_every + 1) * cfg.eval_every
             if time.time() - last_ckpt > cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = time.time()
@@ -544,13 +565,13 @@ def train(cfg, resume=False):
                       "eval_returns": rets}
             write(result)
         checkpoint()
-        make_plots(logdir, env.unit_names, trace if cfg.eval_episodes else None)
+        make_plots(logdir, unit_names, trace if cfg.eval_episodes else None)
         bar.close()
         print(f"done: {counters['env_steps']} frames, {counters['updates']} updates in {time.time() - start:.0f} s"
               + (f"; eval return {result['eval_return_mean']:.1f}" if result else "") + f"; outputs in {logdir}")
         return result
     except KeyboardInterrupt:
-        # the checkpoint holds whole vector steps; the next --resume starts fresh episodes from there
+        # the learner as it is now (perhaps between the updates of one vector step); --resume starts fresh episodes
         checkpoint()
         bar.close()
         print(f"interrupted at {counters['env_steps']} frames: checkpoint saved; continue with "
@@ -585,6 +606,10 @@ def parse_args(argv=None):
         unknown = set(base) - {f.name for f in dataclasses.fields(TD3Config)}
         if unknown:
             parser.error(f"{path}: unknown keys {sorted(unknown)}: not a fasttd3.py run")
+        fixed = sorted(k for k in explicit if k in RUN_SHAPE and explicit[k] != base[k])
+        if fixed:
+            parser.error(f"--resume keeps the run's {', '.join('--' + k for k in fixed)}: its networks, replay and "
+                         "environments were built with them")
     else:
         base = dataclasses.asdict(TD3Config(**PRESETS[args.config or "cpu"]))
     cfg = TD3Config(**{**base, **explicit})

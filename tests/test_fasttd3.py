@@ -198,8 +198,12 @@ def test_a_short_run_writes_every_output_and_resumes(tmp_path):
     assert (d / "videos" / "eval.mp4").is_file()
     ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
     assert ckpt["counters"]["env_steps"] == 600
+    with (d / "metrics.jsonl").open("a") as f:   # a line written after the checkpoint, as by a run that crashed
+        f.write(json.dumps({"env_steps": 700, "wall_s": 1.0}) + "\n")
     fasttd3.main(["--resume", str(d), "--steps", "800"])
     rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+    frames = [r["env_steps"] for r in rows if "eval_returns" not in r]
+    assert frames == sorted(frames) and 700 not in frames            # trimmed back to the checkpoint
     assert rows[-1]["env_steps"] == 800 and torch.load(d / "checkpoint.pt", weights_only=True)["counters"]["updates"] > \
         ckpt["counters"]["updates"]
 
@@ -217,9 +221,13 @@ def test_bad_input_is_a_clear_error(flags, message, capsys):
     assert e.value.code == 2 and message in capsys.readouterr().err
 
 
-def test_a_corrupt_checkpoint_is_a_clear_error(tmp_path, capsys):
+def test_a_corrupt_checkpoint_or_a_resume_that_changes_the_run_is_a_clear_error(tmp_path, capsys):
     d = tmp_path / "run"
     fasttd3.main(SMALL + ["--steps", "200", "--logdir", str(d), "--eval_episodes", "0"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        fasttd3.main(["--resume", str(d), "--steps", "400", "--num_envs", "3"])
+    assert e.value.code == 2 and "keeps the run's --num_envs" in capsys.readouterr().err
     (d / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit) as e:
         fasttd3.main(["--resume", str(d), "--steps", "400"])
