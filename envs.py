@@ -68,6 +68,12 @@ MYO_INSTALL = "pip install -r requirements-myosuite.txt"
 # shows the whole body; the quadruped's camera 0 is far away, so DreamerV3 uses camera 2 there.
 _CAMERA = {"quadruped": 2}
 
+# NOTE (not in the paper): images (pixel observations and videos) are rendered without shadows, reflections
+# and skybox: the body and the floor look as in dm_control's default images, the sky is black and the floor
+# mirrors nothing. With software (EGL) rendering on a CPU that is about 6x faster (walker at 64x64: 30 ms ->
+# 5 ms a frame), which is what makes training from pixels on two cores possible (results/render.md).
+RENDER_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
+
 
 def list_tasks():
     """All task names, sorted: every DMC suite task as 'domain_task' (e.g. 'humanoid_walk') and the
@@ -265,7 +271,8 @@ class Env:
         physics = self.dmc.physics
         # dm_control returns a vertically flipped *view* (negative strides), which torch cannot wrap:
         # .copy() makes it a plain contiguous array first.
-        return _square_image(lambda side: physics.render(height=side, width=side, camera_id=self.camera).copy(),
+        return _square_image(lambda side: physics.render(height=side, width=side, camera_id=self.camera,
+                                                         render_flag_overrides=RENDER_FLAGS).copy(),
                              physics.model.vis.global_, self.size if size is None else size)
 
     def close(self):

@@ -108,12 +108,25 @@ def test_pixel_obs():
     assert env.render(700).shape == (700, 700, 3)  # larger than MuJoCo's 640x480 offscreen buffer
 
 
+def test_images_are_rendered_without_shadows_reflections_and_skybox():
+    """Pixels and videos: the scene without shadows, reflections and skybox (RENDER_FLAGS, the fast setting),
+    which differs from dm_control's default image; the same state gives the same image every time."""
+    env = envs.make_env("walker_walk", obs="pixels", size=64, seed=3)
+    obs = env.reset()
+    default = torch.as_tensor(env.dmc.physics.render(64, 64, camera_id=0).copy()).permute(2, 0, 1)
+    assert not torch.equal(obs, default)
+    assert (obs.float() - default.float()).abs().mean() > 5            # the sky and the floor's mirror image
+    assert torch.equal(obs, env.render().permute(2, 0, 1)) and torch.equal(env.render(), env.render())
+    again = envs.make_env("walker_walk", obs="pixels", size=64, seed=3).reset()
+    assert torch.equal(obs, again)                                      # the same seed, the same image
+
+
 def test_quadruped_renders_from_camera_2():
     env = envs.make_env("quadruped_walk", obs="pixels", size=64)
     obs = env.reset()
     assert env.camera == 2
-    camera0 = torch.as_tensor(env.dmc.physics.render(64, 64, camera_id=0).copy()).permute(2, 0, 1)
-    camera2 = torch.as_tensor(env.dmc.physics.render(64, 64, camera_id=2).copy()).permute(2, 0, 1)
+    render = lambda cam: env.dmc.physics.render(64, 64, camera_id=cam, render_flag_overrides=envs.RENDER_FLAGS).copy()
+    camera0, camera2 = (torch.as_tensor(render(cam)).permute(2, 0, 1) for cam in (0, 2))
     assert torch.equal(obs, camera2) and not torch.equal(obs, camera0)
     assert envs.make_env("cartpole_balance").camera == 0
 
