@@ -13,6 +13,7 @@
     python bench.py random --tasks cartpole_balance humanoid_stand
                                   # return of uniform random actions on the evaluation seeds (a baseline)
     python bench.py fasttd3       # fasttd3.py: ms per critic / actor update and env transitions/s, both presets
+    python bench.py render        # ms per rendered frame: image sizes x shadows / reflections / skybox / multisampling
 
 Each command prints a table and, as its LAST line, one JSON object with the headline figures.
 The models are untrained: the cost of a planning call or an update does not depend on the weights.
@@ -200,6 +201,63 @@ def bench_throughput(args):
     out["humanoid_smc_acting_fps"] = round(frames / (time.perf_counter() - t), 1)
     print(f"humanoid_walk env frames/s: random actions {out['humanoid_random_fps']}, "
           f"acting with SMC (tiny, no updates) {out['humanoid_smc_acting_fps']}")
+    print(json.dumps(out))
+
+
+# ----------------------------------------------------------------------------------------------
+# render: ms per frame for each image size and scene option (pixel observations, videos)
+# ----------------------------------------------------------------------------------------------
+
+RENDER_SETTINGS = {   # name -> (render_flag_overrides, offscreen multisamples or None for the model's own)
+    "default": ({}, None),
+    "no shadow": ({"shadow": False}, None),
+    "no reflection": ({"reflection": False}, None),
+    "no skybox": ({"skybox": False}, None),
+    "all three off (envs.RENDER_FLAGS)": (envs.RENDER_FLAGS, None),
+    "all three off, no multisampling": (envs.RENDER_FLAGS, 0),
+}
+
+
+def bench_render(args):
+    """Median ms per frame of physics.render (dm_control's, which keeps its renderer between calls) and of a
+    mujoco.Renderer made once and reused, per size and scene setting, after a warm-up; one image of each setting
+    at 64x64 (upscaled 4x, nearest) in --images."""
+    import cv2
+    import mujoco
+    from pathlib import Path
+    out, images = {}, Path(args.images)
+    images.mkdir(parents=True, exist_ok=True)
+    print(f"{args.task}: ms per frame (median of {args.frames}), torch threads {torch.get_num_threads()}")
+    print(f"{'setting':>36} " + " ".join(f"{s:>7}" for s in args.sizes) + f" {'Renderer 64':>12}")
+    for name, (flags, samples) in RENDER_SETTINGS.items():
+        env = envs.make_env(args.task, seed=0)
+        env.reset()
+        for _ in range(20):
+            env.step(torch.zeros(env.action_dim))
+        physics = env.dmc.physics
+        if samples is not None:
+            physics.model.vis.quality.offsamples = samples
+        cells = []
+        for size in args.sizes:
+            render = lambda: physics.render(size, size, camera_id=env.camera, render_flag_overrides=flags)
+            cells.append(median_ms(render, args.frames))
+            out[f"{name}/{size}"] = round(cells[-1], 2)
+        # mujoco's own Renderer, reused: the same scene flags on its scene
+        renderer = mujoco.Renderer(physics.model.ptr, 64, 64)
+        for flag, on in flags.items():
+            renderer.scene.flags[getattr(mujoco.mjtRndFlag, f"mjRND_{flag.upper()}")] = on
+        def draw():
+            renderer.update_scene(physics.data.ptr, camera=env.camera)
+            return renderer.render()
+        cells.append(median_ms(draw, args.frames))
+        out[f"{name}/Renderer64"] = round(cells[-1], 2)
+        image = physics.render(64, 64, camera_id=env.camera, render_flag_overrides=flags)
+        slug = name.split(" (")[0].replace(" ", "_").replace(",", "")
+        cv2.imwrite(str(images / f"{args.task}_{slug}.png"),
+                    cv2.cvtColor(cv2.resize(image, (256, 256), interpolation=cv2.INTER_NEAREST), cv2.COLOR_RGB2BGR))
+        renderer.close()
+        env.close()
+        print(f"{name:>36} " + " ".join(f"{c:7.1f}" for c in cells[:-1]) + f" {cells[-1]:12.1f}")
     print(json.dumps(out))
 
 
@@ -792,6 +850,11 @@ def main(argv=None):
     p.add_argument("--sizes", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
     p.add_argument("--device", default="cpu")
     p.add_argument("--compile", action="store_true", help="with --compile (torch.compile of the world-model loss)")
+    p = sub.add_parser("render", help="ms per rendered frame for each image size and scene option")
+    p.add_argument("--task", default="walker_walk")
+    p.add_argument("--sizes", nargs="+", type=int, default=[32, 48, 64, 84])
+    p.add_argument("--frames", type=int, default=50)
+    p.add_argument("--images", default="results/render", help="where the one image of each setting goes")
     p = sub.add_parser("fasttd3", help="fasttd3.py: ms per update and env transitions per second of its presets")
     p.add_argument("--task", default="walker_walk")
     p.add_argument("--presets", nargs="+", default=["cpu", "fasttd3"])
@@ -836,7 +899,7 @@ def main(argv=None):
         args.tasks = list(RUNG_TASKS if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets,
-     "fasttd3": bench_fasttd3}[args.command](args)
+     "fasttd3": bench_fasttd3, "render": bench_render}[args.command](args)
 
 
 if __name__ == "__main__":
