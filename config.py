@@ -177,6 +177,11 @@ CHOICES = {
 }
 
 
+# what a run's networks are built for: --resume and --eval cannot change them
+RUN_SHAPE = ("task", "obs", "size", "units", "preference", "deter", "hidden", "stoch_groups", "stoch_classes",
+             "mlp_layers", "cnn_depth")
+
+
 def parse_bool(s: str) -> bool:
     """'true/false/1/0/yes/no' (any case) -> bool; argparse turns the error into exit code 2."""
     table = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
@@ -247,6 +252,10 @@ def validate(cfg: Config, check_task=None) -> None:
         need(getattr(c, name) > 0, f"--{name} must be > 0 (got {getattr(c, name)})")
 
     # Ranges and relations between fields.
+    from world_model import PIXEL_SIZES
+    need(c.obs != "pixels" or c.size in PIXEL_SIZES,
+         f"--size must be one of {', '.join(map(str, PIXEL_SIZES))} with --obs pixels: the CNN halves the image down "
+         f"to 4 x 4 (got {c.size})")
     need(0 < c.gamma <= 1, f"--gamma must be in (0, 1] (got {c.gamma})")
     need(0 <= c.lam <= 1, f"--lam must be in [0, 1] (got {c.lam})")
     need(0 < c.topk_frac <= 1, f"--topk_frac must be in (0, 1] (got {c.topk_frac})")
@@ -316,6 +325,10 @@ def parse_args(argv=None, check_task=None) -> tuple[Config, argparse.Namespace]:
         except ValueError as e:
             parser.error(str(e))
         base["logdir"] = str(run_dir)  # the run keeps writing into its own directory
+        changed = sorted(k for k in RUN_SHAPE if k in explicit and explicit[k] != base[k])
+        if changed:
+            parser.error(f"--resume/--eval keep the run's {', '.join('--' + k + ' ' + str(base[k]) for k in changed)}: "
+                         f"its networks were built for them (got {', '.join(str(explicit[k]) for k in changed)})")
     else:
         base = dataclasses.asdict(Config(**PRESETS[args.config or "tiny"]))
     cfg = Config(**{**base, **explicit})

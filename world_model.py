@@ -150,34 +150,46 @@ class ChannelNorm(nn.LayerNorm):
         return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
-class ConvEncoder(nn.Module):
-    """3x64x64 uint8 image -> embedding: 4 stride-2 stages (64 -> 32 -> 16 -> 8 -> 4), depth d,2d,4d,8d."""
+PIXEL_SIZES = (16, 32, 64, 128)   # image sides the CNNs take: halved stage by stage down to 4 x 4
 
-    def __init__(self, depth):
+
+def cnn_stages(size):
+    """Stride-2 stages from size x size down to 4 x 4: log2(size / 4) (4 at 64x64, DreamerV3's)."""
+    if size not in PIXEL_SIZES:
+        raise ValueError(f"image size {size} is not one of {PIXEL_SIZES}: the CNN halves it down to 4 x 4")
+    return int(math.log2(size)) - 2
+
+
+class ConvEncoder(nn.Module):
+    """3 x size x size uint8 image -> embedding: stride-2 stages down to 4 x 4 (64 -> 32 -> 16 -> 8 -> 4 at
+    64x64), depth d, 2d, 4d, ... per stage."""
+
+    def __init__(self, depth, size=64):
         super().__init__()
         mods, cin = [], 3
-        for i in range(4):
+        for i in range(cnn_stages(size)):
             cout = depth * 2 ** i
             mods += [nn.Conv2d(cin, cout, 4, 2, 1, bias=False), ChannelNorm(cout), nn.SiLU()]
             cin = cout
         self.net = nn.Sequential(*mods)
-        self.out_dim = cin * 4 * 4
+        self.size, self.out_dim = size, cin * 4 * 4
 
-    def forward(self, obs):                                            # [..., 3, 64, 64] uint8
+    def forward(self, obs):                                            # [..., 3, size, size] uint8
         lead = obs.shape[:-3]
-        x = obs.reshape(-1, *obs.shape[-3:]).float() / 255.0 - 0.5     # [N, 3, 64, 64] in [-0.5, 0.5]
-        return self.net(x).reshape(*lead, self.out_dim)                # [..., 8d*4*4]
+        x = obs.reshape(-1, *obs.shape[-3:]).float() / 255.0 - 0.5     # [N, 3, size, size] in [-0.5, 0.5]
+        return self.net(x).reshape(*lead, self.out_dim)                # [..., C * 4 * 4]
 
 
 class ConvDecoder(nn.Module):
-    """feat -> 3x64x64 image in [0, 1] (mean of a unit-variance Gaussian): the encoder mirrored."""
+    """feat -> 3 x size x size image in [0, 1] (mean of a unit-variance Gaussian): the encoder mirrored."""
 
-    def __init__(self, feat_dim, depth):
+    def __init__(self, feat_dim, depth, size=64):
         super().__init__()
-        self.depth = depth
-        self.inp = nn.Linear(feat_dim, 8 * depth * 4 * 4)
-        mods, cin = [], 8 * depth
-        for i in range(3):
+        stages = cnn_stages(size)
+        self.size, self.top = size, depth * 2 ** (stages - 1)          # channels at 4 x 4 (8d at 64x64)
+        self.inp = nn.Linear(feat_dim, self.top * 4 * 4)
+        mods, cin = [], self.top
+        for i in range(stages - 1):
             cout = cin // 2
             mods += [nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False), ChannelNorm(cout), nn.SiLU()]
             cin = cout
@@ -186,8 +198,8 @@ class ConvDecoder(nn.Module):
 
     def forward(self, feat):                                           # [..., F]
         lead = feat.shape[:-1]
-        x = self.inp(feat.reshape(-1, feat.shape[-1])).reshape(-1, 8 * self.depth, 4, 4)
-        return (self.net(x) + 0.5).reshape(*lead, 3, 64, 64)           # [..., 3, 64, 64]
+        x = self.inp(feat.reshape(-1, feat.shape[-1])).reshape(-1, self.top, 4, 4)
+        return (self.net(x) + 0.5).reshape(*lead, 3, self.size, self.size)   # [..., 3, size, size]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -401,7 +413,7 @@ class WorldModel(nn.Module):
         super().__init__()
         self.pixels = len(obs_shape) == 3
         if self.pixels:
-            self.encoder = ConvEncoder(cfg.cnn_depth)
+            self.encoder = ConvEncoder(cfg.cnn_depth, obs_shape[-1])
             embed_dim = self.encoder.out_dim
         else:   # state vector: MLP on symlog(obs)
             self.encoder = mlp(obs_shape[0], cfg.hidden, cfg.mlp_layers)
@@ -409,7 +421,7 @@ class WorldModel(nn.Module):
         self.rssm = RSSM(embed_dim, action_dim, cfg.deter, cfg.hidden,
                          cfg.stoch_groups, cfg.stoch_classes, cfg.unimix)
         F_ = self.rssm.feat_dim
-        self.decoder = (ConvDecoder(F_, cfg.cnn_depth) if self.pixels
+        self.decoder = (ConvDecoder(F_, cfg.cnn_depth, obs_shape[-1]) if self.pixels
                         else mlp(F_, cfg.hidden, cfg.mlp_layers, obs_shape[0]))
         # NOTE (not in the paper): Eq. 7 lists a reward and a continue predictor; we give each its own
         # MLP, as DreamerV3 does (the paper does not say whether they share layers).

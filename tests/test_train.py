@@ -355,7 +355,8 @@ def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path, monkeypatch, c
     ["--collect", "planner"], ["--collect", "planner", "--planner", "cem"], ["--collect", "planner", "--planner", "mppi"],
     ["--planner", "policy"], ["--preference", "off"],
     ["--div_scale", "0", "--cst_scale", "0"], ["--prompt_sampler", "gumbel_topk", "--topk_frac", "0.1"],
-    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--collect", "planner", "--smc_loglik", "true"],
+    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--obs", "pixels", "--size", "32"],
+    ["--collect", "planner", "--smc_loglik", "true"],
     # Algorithm 1 line 14 and Eq. 3-5 as printed (the paper preset's choices at the small sizes)
     ["--candidate_action", "keep", "--div_std", "grad", "--div_cst_norm", "sum", "--div_cst_retnorm", "false",
      "--div_cst_gate", "false"],
@@ -407,6 +408,8 @@ def test_myosuite_task_trains_and_reports_success(tmp_path):
     (["--task", "humanoid_wlak"], "humanoid_walk"),
     (["--prior_logits", "no_such_joint=1"], "no_such_joint"),
     (["--resume", "/nonexistent/run"], "config.json"),
+    (["--obs", "pixels", "--size", "7"], "--size must be one of 16, 32, 64, 128"),
+    (["--obs", "pixels", "--size", "48"], "--size must be one of"),
 ])
 def test_bad_input_exits_2_before_creating_anything(tmp_path, flags, message):
     logdir = tmp_path / "never"
@@ -415,6 +418,18 @@ def test_bad_input_exits_2_before_creating_anything(tmp_path, flags, message):
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert not logdir.exists()
+
+
+def test_resuming_or_evaluating_a_run_with_other_network_shapes_is_a_clear_error(finished_run, capsys):
+    """A run trained from states cannot be resumed or evaluated from pixels (nor with other sizes): exit 2 with
+    a message that names the run's setting, before anything is loaded."""
+    for mode in ("--resume", "--eval"):
+        with pytest.raises(SystemExit) as e:
+            train.main([mode, str(finished_run), "--obs", "pixels"])
+        assert e.value.code == 2 and "keep the run's --obs state" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        train.main(["--resume", str(finished_run), "--deter", "64"])
+    assert e.value.code == 2 and "--deter 32" in capsys.readouterr().err
 
 
 def test_value_calibration_is_the_discounted_return_from_each_acted_state():

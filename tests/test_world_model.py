@@ -833,6 +833,25 @@ def test_world_model_pixels_loss_and_gradients():
     assert math.isclose(m["wm_recon"], recon, rel_tol=1e-4)
 
 
+@pytest.mark.parametrize("size", [16, 32, 128])
+def test_world_model_pixels_at_every_size_the_cnn_takes(size):
+    """16, 32 and 128 pixels (64 above): the CNNs halve the image down to 4 x 4 in log2(size / 4) stages,
+    the decoder gives back size x size, and the loss trains the encoder; any other size is a clear error."""
+    cfg = small_cfg(cnn_depth=4)
+    torch.manual_seed(0)
+    wm = WorldModel((3, size, size), 2, cfg)
+    assert len([m for m in wm.encoder.net if isinstance(m, torch.nn.Conv2d)]) == world_model.cnn_stages(size) == int(math.log2(size)) - 2
+    batch = random_batch(2, 4, (3, size, size), 2)
+    loss, post, _ = wm.loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and wm.encoder.net[0].weight.grad.abs().max() > 0
+    with torch.no_grad():
+        assert wm.decoder(wm.rssm.feat(post)).shape == (2, 4, 3, size, size)
+    for bad in (7, 48, 256):
+        with pytest.raises(ValueError, match="not one of"):
+            WorldModel((3, bad, bad), 2, cfg)
+
+
 # =============================================================================================
 # 12. Determinism
 # =============================================================================================
