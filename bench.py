@@ -302,9 +302,40 @@ def bench_fasttd3(args):
             vec.step(torch.rand(n, D) * 2 - 1)
         out[f"{preset}_env_transitions_per_s"] = round(steps * n / (time.perf_counter() - t), 1)
         vec.close()
-        print(f"{preset}: {n} envs in this process, random actions: {out[f'{preset}_env_transitions_per_s']} transitions/s "
+        # the same envs split over two worker processes (one per core), stepped through pipes
+        import multiprocessing as mp
+        ctx = mp.get_context("fork")
+        pipes, workers = [], []
+        for half in (list(range(0, n, 2)), list(range(1, n, 2))):
+            here, there = ctx.Pipe()
+            w = ctx.Process(target=_env_worker, args=(there, args.task, half), daemon=True)
+            w.start()
+            pipes.append((here, len(half)))
+            workers.append(w)
+        for pipe, _ in pipes:
+            pipe.recv()                                   # each worker's first observations
+        t = time.perf_counter()
+        for _ in range(steps):
+            for pipe, k in pipes:
+                pipe.send(torch.rand(k, D) * 2 - 1)
+            torch.cat([pipe.recv()[0] for pipe, _ in pipes])
+        out[f"{preset}_env_transitions_per_s_2proc"] = round(steps * n / (time.perf_counter() - t), 1)
+        for (pipe, _), w in zip(pipes, workers):
+            pipe.send(None)
+            w.join()
+        print(f"{preset}: {n} envs, random actions: {out[f'{preset}_env_transitions_per_s']} transitions/s in this "
+              f"process, {out[f'{preset}_env_transitions_per_s_2proc']} in two worker processes "
               f"(action repeat 2: twice as many frames)")
     print(json.dumps(out))
+
+
+def _env_worker(conn, task, seeds):
+    """A worker process of bench_fasttd3: steps a VecEnv of `seeds` for every batch of actions it receives."""
+    vec = envs.make_vec_env(task, seeds, autoreset=True)
+    conn.send(vec.reset())
+    while (actions := conn.recv()) is not None:
+        conn.send(vec.step(actions))
+    vec.close()
 
 
 # ----------------------------------------------------------------------------------------------
