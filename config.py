@@ -51,8 +51,9 @@ class Config:
     # FOCUS below the flat variant; at 64 with 64 starts the flat variant is above them on walker_stand and
     # cartpole_balance and FOCUS level with it on all three (results/sweep.md, results/README.md).
     train_ratio: float = field(default=64.0, metadata={"help": "replayed time steps trained on per env frame; updates/frame = train_ratio/(batch_size*batch_length)"})
-    eval_every: int = field(default=10_000, metadata={"help": "evaluate every this many env frames"})
-    # 10 episodes side by side (one batched plan per decision) cost about 4-6x one episode on two cores
+    # 25K: the rungs (50K, 100K) are evaluation points, and the 20K-frame main job has its final one only
+    eval_every: int = field(default=25_000, metadata={"help": "evaluate every this many env frames (and at the end)"})
+    # 10 episodes side by side (one batched plan per decision) cost about 4x one episode on two cores
     eval_episodes: int = field(default=10, metadata={"help": "episodes per evaluation, run side by side (0 = no evaluation)"})
     log_every: int = field(default=1_000, metadata={"help": "write a metrics.jsonl line every this many env frames"})
     checkpoint_every_s: float = field(default=300.0, metadata={"help": "write checkpoint.pt every this many seconds of wall time"})

@@ -142,7 +142,8 @@ def test_every_field_is_a_flag(tmp_path):
             v = not f.default
             argv += [f"--{f.name}", str(v).lower()]
         elif f.type is int:
-            v = 1 if f.name == "n_c" else f.default + 1  # preference=off requires n_c=1
+            # preference=off requires n_c=1, and pixels a size the CNN takes
+            v = 1 if f.name == "n_c" else 32 if f.name == "size" else f.default + 1
             argv += [f"--{f.name}", str(v)]
         elif f.type is float:
             v = f.default / 2
