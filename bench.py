@@ -208,13 +208,13 @@ def bench_throughput(args):
 # render: ms per frame for each image size and scene option (pixel observations, videos)
 # ----------------------------------------------------------------------------------------------
 
-RENDER_SETTINGS = {   # name -> (render_flag_overrides, offscreen multisamples or None for the model's own)
-    "default": ({}, None),
-    "no shadow": ({"shadow": False}, None),
-    "no reflection": ({"reflection": False}, None),
-    "no skybox": ({"skybox": False}, None),
-    "all three off (envs.RENDER_FLAGS)": (envs.RENDER_FLAGS, None),
-    "all three off, no multisampling": (envs.RENDER_FLAGS, 0),
+RENDER_SETTINGS = {   # name -> (render_flag_overrides, offscreen multisamples: 4 is MuJoCo's default, the DMC models')
+    "default": ({}, 4),
+    "no shadow": ({"shadow": False}, 4),
+    "no reflection": ({"reflection": False}, 4),
+    "no skybox": ({"skybox": False}, 4),
+    "all three off": (envs.RENDER_FLAGS, 4),
+    "all three off, no multisampling (envs.py)": (envs.RENDER_FLAGS, envs.RENDER_OFFSAMPLES),
 }
 
 
@@ -235,8 +235,7 @@ def bench_render(args):
         for _ in range(20):
             env.step(torch.zeros(env.action_dim))
         physics = env.dmc.physics
-        if samples is not None:
-            physics.model.vis.quality.offsamples = samples
+        physics.model.vis.quality.offsamples = samples   # before this env's first image
         cells = []
         for size in args.sizes:
             render = lambda: physics.render(size, size, camera_id=env.camera, render_flag_overrides=flags)

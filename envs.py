@@ -68,11 +68,13 @@ MYO_INSTALL = "pip install -r requirements-myosuite.txt"
 # shows the whole body; the quadruped's camera 0 is far away, so DreamerV3 uses camera 2 there.
 _CAMERA = {"quadruped": 2}
 
-# NOTE (not in the paper): images (pixel observations and videos) are rendered without shadows, reflections
-# and skybox: the body and the floor look as in dm_control's default images, the sky is black and the floor
-# mirrors nothing. With software (EGL) rendering on a CPU that is about 6x faster (walker at 64x64: 30 ms ->
-# 5 ms a frame), which is what makes training from pixels on two cores possible (results/render.md).
+# NOTE (not in the paper): images (pixel observations and videos) are rendered without shadows, reflections,
+# skybox and multisampling: the body and the floor look as in dm_control's default images, the sky is black, the
+# floor mirrors nothing and edges are not smoothed. With software (EGL) rendering on a CPU that is 7-8x faster
+# (64x64 on one core: walker 26.6 -> 3.7 ms a frame, humanoid 59.2 -> 7.1 ms), which is what makes training from
+# pixels on two cores possible (`python bench.py render`, results/render.md).
 RENDER_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
+RENDER_OFFSAMPLES = 0   # multisamples of the offscreen buffer (the models ask for 4)
 
 
 def list_tasks():
@@ -188,6 +190,7 @@ class Env:
         self.dmc = suite.load(domain, task_name, task_kwargs={"random": seed})
         self.camera = _CAMERA.get(domain, 0)
         physics = self.dmc.physics
+        physics.model.vis.quality.offsamples = RENDER_OFFSAMPLES   # before the first image (RENDER_FLAGS)
 
         # Observations: the suite hands out an OrderedDict of arrays; its key order (the order of
         # observation_spec()) fixes where each entry lands in the flat state vector.

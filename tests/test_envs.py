@@ -109,9 +109,11 @@ def test_pixel_obs():
 
 
 def test_images_are_rendered_without_shadows_reflections_and_skybox():
-    """Pixels and videos: the scene without shadows, reflections and skybox (RENDER_FLAGS, the fast setting),
-    which differs from dm_control's default image; the same state gives the same image every time."""
+    """Pixels and videos: the scene without shadows, reflections, skybox and multisampling (RENDER_FLAGS,
+    RENDER_OFFSAMPLES: the fast setting), which differs from dm_control's default image; the same state gives the
+    same image every time."""
     env = envs.make_env("walker_walk", obs="pixels", size=64, seed=3)
+    assert env.dmc.physics.model.vis.quality.offsamples == envs.RENDER_OFFSAMPLES == 0
     obs = env.reset()
     default = torch.as_tensor(env.dmc.physics.render(64, 64, camera_id=0).copy()).permute(2, 0, 1)
     assert not torch.equal(obs, default)
