@@ -181,7 +181,7 @@ CHOICES = {
 }
 
 
-# what a run's networks are built for: --resume and --eval cannot change them
+# what a run's networks are built for: --resume cannot change them
 RUN_SHAPE = ("task", "obs", "size", "units", "preference", "deter", "hidden", "stoch_groups", "stoch_classes",
              "mlp_layers", "cnn_depth")
 
@@ -330,8 +330,8 @@ def parse_args(argv=None, check_task=None) -> tuple[Config, argparse.Namespace]:
             parser.error(str(e))
         base["logdir"] = str(run_dir)  # the run keeps writing into its own directory
         changed = sorted(k for k in RUN_SHAPE if k in explicit and explicit[k] != base[k])
-        if changed:
-            parser.error(f"--resume/--eval keep the run's {', '.join('--' + k + ' ' + str(base[k]) for k in changed)}: "
+        if changed and args.resume:   # (--eval may build other learners on the run's world model: diagnose.py)
+            parser.error(f"--resume keeps the run's {', '.join('--' + k + ' ' + str(base[k]) for k in changed)}: "
                          f"its networks were built for them (got {', '.join(str(explicit[k]) for k in changed)})")
     else:
         base = dataclasses.asdict(Config(**PRESETS[args.config or "tiny"]))

@@ -938,7 +938,7 @@ def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
     (Focus.update takes them per prompt pair and dimension)."""
     monkeypatch.setattr(RSSM, "_sample", mode_sample)
     monkeypatch.setattr(focus, "straight_through_bernoulli", binary_prompts)
-    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None: mean)
+    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None, clip_grad=None: mean)
     units = [[0], [1, 2]]
     cfg = small_cfg(horizon=3, n_c=4)
     torch.manual_seed(0)
@@ -1003,7 +1003,8 @@ def test_resampled_candidate_action_continues_from_a_fresh_action_of_the_chosen_
     drawn = []
     real_sample_action = focus.sample_action
     monkeypatch.setattr(focus, "sample_action",
-                        lambda mean, std, generator=None: drawn.append(real_sample_action(mean, std, generator))
+                        lambda mean, std, generator=None, clip_grad="straight_through":
+                        drawn.append(real_sample_action(mean, std, generator, clip_grad))
                         or drawn[-1])
     cfg = small_cfg(horizon=1, candidate_action="resample")
     wm, agent, post = make_models(cfg)
