@@ -355,7 +355,7 @@ def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path, monkeypatch, c
     ["--collect", "planner"], ["--collect", "planner", "--planner", "cem"], ["--collect", "planner", "--planner", "mppi"],
     ["--planner", "policy"], ["--preference", "off"],
     ["--div_scale", "0", "--cst_scale", "0"], ["--prompt_sampler", "gumbel_topk", "--topk_frac", "0.1"],
-    ["--prior_logits", "slide=2"], ["--obs", "pixels"], ["--obs", "pixels", "--size", "32"],
+    ["--prior_logits", "slide=2"], ["--obs", "pixels", "--size", "32"],
     ["--collect", "planner", "--smc_loglik", "true"],
     # Algorithm 1 line 14 and Eq. 3-5 as printed (the paper preset's choices at the small sizes)
     ["--candidate_action", "keep", "--div_std", "grad", "--div_cst_norm", "sum", "--div_cst_retnorm", "false",

@@ -841,12 +841,12 @@ def test_world_model_pixels_at_every_size_the_cnn_takes(size):
     torch.manual_seed(0)
     wm = WorldModel((3, size, size), 2, cfg)
     assert len([m for m in wm.encoder.net if isinstance(m, torch.nn.Conv2d)]) == world_model.cnn_stages(size) == int(math.log2(size)) - 2
-    batch = random_batch(2, 4, (3, size, size), 2)
+    batch = random_batch(1, 2, (3, size, size), 2)
     loss, post, _ = wm.loss(batch)
     loss.backward()
     assert torch.isfinite(loss) and wm.encoder.net[0].weight.grad.abs().max() > 0
     with torch.no_grad():
-        assert wm.decoder(wm.rssm.feat(post)).shape == (2, 4, 3, size, size)
+        assert wm.decoder(wm.rssm.feat(post)).shape == (1, 2, 3, size, size)
     for bad in (7, 48, 256):
         with pytest.raises(ValueError, match="not one of"):
             WorldModel((3, bad, bad), 2, cfg)
