@@ -181,6 +181,9 @@ CHOICES = {
 }
 
 
+# image sides the CNNs take (world_model.cnn_stages): halved stage by stage down to 4 x 4
+PIXEL_SIZES = (16, 32, 64, 128)
+
 # what a run's networks are built for: --resume cannot change them
 RUN_SHAPE = ("task", "obs", "size", "units", "preference", "deter", "hidden", "stoch_groups", "stoch_classes",
              "mlp_layers", "cnn_depth")
@@ -256,7 +259,6 @@ def validate(cfg: Config, check_task=None) -> None:
         need(getattr(c, name) > 0, f"--{name} must be > 0 (got {getattr(c, name)})")
 
     # Ranges and relations between fields.
-    from world_model import PIXEL_SIZES
     need(c.obs != "pixels" or c.size in PIXEL_SIZES,
          f"--size must be one of {', '.join(map(str, PIXEL_SIZES))} with --obs pixels: the CNN halves the image down "
          f"to 4 x 4 (got {c.size})")

@@ -378,29 +378,33 @@ class FastTD3(nn.Module):
 # 6. The training loop, evaluation, checkpoints and pictures
 # =============================================================================================
 
+class GreedyActing:
+    """train.evaluate's acting interface for FastTD3: its actor without exploration noise (with prompts drawn
+    from pi_phi1 for FastTD3-FOCUS); nothing to keep between decisions."""
+
+    def __init__(self, agent, device):
+        self.agent, self.device = agent, device
+
+    def reset(self):
+        pass
+
+    def __call__(self, obs, generator):
+        action, info = self.agent.act(obs.to(self.device), None, generator)
+        return action.cpu(), info
+
+
 def evaluate(agent, cfg, generator, record=False):
-    """cfg.eval_episodes episodes side by side without exploration noise (prompts still drawn from pi_phi1),
-    on the evaluation seeds train.py uses. -> (returns, trace of the first episode's prompts and frames)."""
+    """cfg.eval_episodes episodes side by side (train.evaluate) on the evaluation seeds train.py uses.
+    -> (returns, trace of the first episode's prompts and frames)."""
     import envs
     from train import eval_seeds
+    from train import evaluate as evaluate_side_by_side
     env = envs.make_vec_env(cfg.task, eval_seeds(cfg.seed, cfg.eval_episodes), action_repeat=cfg.action_repeat,
                             max_frames=cfg.episode_frames)
-    trace = {"prompt": [], "probs": [], "frames": []}
     try:
-        obs, ended = env.reset(), torch.zeros(env.n, dtype=torch.bool)
-        returns = torch.zeros(env.n, dtype=torch.float64)
-        while not ended.all():
-            action, info = agent.act(obs.to(cfg.device), None, generator)
-            if record and not ended[0]:
-                if info:
-                    trace["prompt"].append(info["prompt"][0].cpu())
-                    trace["probs"].append(info["probs"][0].cpu())
-                trace["frames"].append(env.envs[0].render(64))
-            obs, reward, ended, _ = env.step(action.cpu())
-            returns += reward
+        return evaluate_side_by_side(env, GreedyActing(agent, cfg.device), generator, record=record)
     finally:
         env.close()
-    return returns.tolist(), trace
 
 
 def save_checkpoint(path, agent, replay, counters, noise_std, generators):
@@ -433,41 +437,24 @@ def load_checkpoint(path, agent, replay, generators):
 
 
 def make_plots(logdir, unit_names, trace=None):
-    """plots/learning_curve.png, plots/losses.png; from an evaluation trace the preference pictures (Fig. 7, 8
-    analogues) and videos/eval.mp4 with the selected units beside each frame."""
+    """plots/learning_curve.png, plots/losses.png; from an evaluation trace the preference pictures (Fig. 7, 15, 8
+    analogues) and videos/eval.mp4 with the selected units beside each frame (train.py's pictures)."""
     import plots
-    from train import read_metrics
+    from train import plot_learning_curve, plot_trace, read_metrics
     rows = read_metrics(Path(logdir) / "metrics.jsonl")
     curve = lambda key: ([r["env_steps"] for r in rows if key in r], [r[key] for r in rows if key in r])
-    evals = [r for r in rows if "eval_return_mean" in r]
-    band = ([r["env_steps"] for r in evals], [r["eval_return_mean"] - r["eval_return_std"] for r in evals],
-            [r["eval_return_mean"] + r["eval_return_std"] for r in evals])
-    plots.line_plot({"train episode": curve("episode_return"), "eval (mean +- std)": curve("eval_return_mean")},
-                    "Episode return", "env frames", "return", Path(logdir) / "plots" / "learning_curve.png",
-                    bands={"eval (mean +- std)": band})
+    plot_learning_curve(rows, "actor", Path(logdir) / "plots" / "learning_curve.png")
     plots.line_plot({k: curve(k) for k in ("critic_loss", "L_div", "L_cst", "prompt_density")},
                     "Losses", "env frames", "", Path(logdir) / "plots" / "losses.png")
-    if trace and trace["prompt"]:
-        prompt, probs = torch.stack(trace["prompt"]), torch.stack(trace["probs"])
-        freq = prompt.mean(0)
-        top = freq.topk(min(8, len(unit_names))).indices.tolist()
-        plots.bar_plot([unit_names[i] for i in top], [freq[i].item() for i in top],
-                       "Most frequently selected control units (Fig. 7)", Path(logdir) / "plots" / "preferences_top8.png")
-        plots.heatmap(probs[:100], unit_names, "Bernoulli probabilities over the first 100 steps (Fig. 8)",
-                      "step", Path(logdir) / "plots" / "preferences_time.png")
-    if trace and trace["frames"]:
-        selected = trace["prompt"] or [None] * len(trace["frames"])
-        frames = [plots.prompt_panel(f, unit_names, s.tolist(), height=256) if s is not None else f
-                  for f, s in zip(trace["frames"], selected)]
-        plots.write_video(frames, Path(logdir) / "videos" / "eval.mp4")
+    if trace:
+        plot_trace(logdir, unit_names, trace)
 
 
 def train(cfg, resume=False):
     import envs
     from tqdm import tqdm
-    from train import eval_generator
+    from train import eval_generator, read_metrics
     logdir, device = Path(cfg.logdir), torch.device(cfg.device)
-    from train import read_metrics
     torch.manual_seed(cfg.seed)
     probe = envs.make_env(cfg.task, action_repeat=cfg.action_repeat)       # sizes and control units
     obs_dim, D, units, unit_names = probe.obs_shape[0], probe.action_dim, probe.control_units, probe.unit_names

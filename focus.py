@@ -363,7 +363,7 @@ def sample_action(mean, std, generator=None, clip_grad="straight_through"):
     NOTE (not in the paper): with clip_grad "straight_through" the clip passes the gradient as if the sample
     were not clipped; the value is the clipped action that the world model and the environment see. "clip"
     (--action_clip_grad, an experiment on ball_in_cup_catch, results/sweep.md) is the clipped action's own
-    gradient: zero for a sample beyond the edge, whose executed action moving the mean or std does not move.
+    gradient: zero for a sample beyond the edge, since moving the mean or std does not move the action executed.
     """
     a = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)
     if clip_grad == "clip":

@@ -163,7 +163,7 @@ def evaluate(env, acting, generator, record=False, video_size=64):
                 trace["prompt"].append(info["prompt"][0].cpu())
             trace["frames"].append(env.envs[0].render(video_size))
         obs, reward, done, infos = env.step(action)
-        returns += reward.double()
+        returns += reward                                # float64, as the env sums its rewards
         for i in torch.nonzero(done & ~acting_done).flatten().tolist():
             last_info[i] = infos[i]
         acting_done = done
@@ -246,13 +246,7 @@ def make_plots(logdir, unit_names, trace=None):
     logdir = Path(logdir)
     rows = read_metrics(logdir / "metrics.jsonl")
     curve = lambda key: ([r["env_steps"] for r in rows if key in r], [r[key] for r in rows if key in r])
-    evals = [r for r in rows if "eval_return_mean" in r]
-    eval_name = f"eval (planner, mean +- std of {len(evals[-1]['eval_returns'])} episodes)" if evals else "eval (planner)"
-    band = ([r["env_steps"] for r in evals], [r["eval_return_mean"] - r["eval_return_std"] for r in evals],
-            [r["eval_return_mean"] + r["eval_return_std"] for r in evals])
-    plots.line_plot({"train episode": curve("episode_return"), eval_name: curve("eval_return_mean")},
-                    "Episode return", "env frames", "return", logdir / "plots" / "learning_curve.png",
-                    bands={eval_name: band})
+    plot_learning_curve(rows, "planner", logdir / "plots" / "learning_curve.png")
     plots.line_plot({k: curve(k) for k in ("wm_recon", "wm_reward_nll", "wm_kl", "wm_loss")},
                     "World-model losses", "env frames", "loss", logdir / "plots" / "losses.png")
     # Is the critic learning? Its value at the real states the agent acted from, against the
@@ -284,7 +278,30 @@ def make_plots(logdir, unit_names, trace=None):
     plots.line_plot(policy,
                     "Policy: action std, |mean|, share of units selected; SMC's effective sample size", "env frames", "",
                     logdir / "plots" / "policy.png")
-    if trace and trace["prompt"]:
+    if trace:
+        plot_trace(logdir, unit_names, trace)
+
+
+def plot_learning_curve(rows, acting, path):
+    """The training episodes' returns and the evaluations' (mean, shaded +- std over their episodes) against env
+    frames, from metrics.jsonl rows; `acting` says in the legend who acts in the evaluations."""
+    import plots
+    evals = [r for r in rows if "eval_return_mean" in r]
+    name = f"eval ({acting}, mean +- std of {len(evals[-1]['eval_returns'])} episodes)" if evals else f"eval ({acting})"
+    band = ([r["env_steps"] for r in evals], [r["eval_return_mean"] - r["eval_return_std"] for r in evals],
+            [r["eval_return_mean"] + r["eval_return_std"] for r in evals])
+    episodes = [r for r in rows if "episode_return" in r]
+    plots.line_plot({"train episode": ([r["env_steps"] for r in episodes], [r["episode_return"] for r in episodes]),
+                     name: (band[0], [r["eval_return_mean"] for r in evals])},
+                    "Episode return", "env frames", "return", path, bands={name: band})
+
+
+def plot_trace(logdir, unit_names, trace):
+    """From an evaluation trace (evaluate's, of its first episode): the preference pictures (Fig. 7, 15 and 8
+    analogues) where there were prompts, and videos/eval.mp4 (Fig. 13 analogue) with the selected units."""
+    import plots
+    logdir = Path(logdir)
+    if trace["prompt"]:
         prompt = torch.stack(trace["prompt"])                                   # [T, U] chosen prompts
         probs = torch.stack(trace["probs"])                                     # [T, U] pi_phi1(s_t)
         freq = prompt.mean(0)                                                   # [U] selection frequency
@@ -295,7 +312,7 @@ def make_plots(logdir, unit_names, trace=None):
                        logdir / "plots" / "preferences_all.png", highlight=set(top))
         plots.heatmap(probs[:100], unit_names, "Bernoulli probabilities over the first 100 steps (Fig. 8)",
                       "step", logdir / "plots" / "preferences_time.png")
-    if trace and trace["frames"]:
+    if trace["frames"]:
         selected = trace["prompt"] or [None] * len(trace["frames"])
         frames = [plots.prompt_panel(f, unit_names, s.tolist(), height=256) if s is not None else f
                   for f, s in zip(trace["frames"], selected)]

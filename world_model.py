@@ -25,6 +25,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from config import PIXEL_SIZES   # the image sides the CNNs take (the command line checks them too)
+
 
 # ----------------------------------------------------------------------------------------------
 # Symlog and two-hot (DreamerV3 Section "Robust predictions")
@@ -150,9 +152,6 @@ class ChannelNorm(nn.LayerNorm):
         return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
-PIXEL_SIZES = (16, 32, 64, 128)   # image sides the CNNs take: halved stage by stage down to 4 x 4
-
-
 def cnn_stages(size):
     """Stride-2 stages from size x size down to 4 x 4: log2(size / 4) (4 at 64x64, DreamerV3's)."""
     if size not in PIXEL_SIZES:
@@ -172,7 +171,7 @@ class ConvEncoder(nn.Module):
             mods += [nn.Conv2d(cin, cout, 4, 2, 1, bias=False), ChannelNorm(cout), nn.SiLU()]
             cin = cout
         self.net = nn.Sequential(*mods)
-        self.size, self.out_dim = size, cin * 4 * 4
+        self.out_dim = cin * 4 * 4
 
     def forward(self, obs):                                            # [..., 3, size, size] uint8
         lead = obs.shape[:-3]
