@@ -34,7 +34,6 @@ import copy
 import dataclasses
 import json
 import math
-import pickle
 import statistics
 import sys
 import time
@@ -409,19 +408,18 @@ def evaluate(agent, cfg, generator, record=False):
 
 def save_checkpoint(path, agent, replay, counters, noise_std, generators):
     """Everything a --resume needs, as tensors, numbers and dicts only (loads with weights_only=True)."""
-    ckpt = {"agent": agent.state_dict(), "actor_opt": agent.actor_opt.state_dict(),
-            "critic_opt": agent.critic_opt.state_dict(), "replay": replay.state_dict(), "counters": dict(counters),
-            "noise_std": noise_std, "generators": {k: g.get_state() for k, g in generators.items()}}
-    tmp = Path(str(path) + ".tmp")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)
+    from train import write_atomic
+    write_atomic(path, {"agent": agent.state_dict(), "actor_opt": agent.actor_opt.state_dict(),
+                        "critic_opt": agent.critic_opt.state_dict(), "replay": replay.state_dict(),
+                        "counters": dict(counters), "noise_std": noise_std,
+                        "generators": {k: g.get_state() for k, g in generators.items()}})
 
 
 def load_checkpoint(path, agent, replay, generators):
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}: the run stopped before its first checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    """Restore what save_checkpoint wrote, in place; returns (counters, noise_std). Errors as train.py's."""
+    from train import read_safely
+
+    def restore(ckpt):
         agent.load_state_dict(ckpt["agent"])
         agent.actor_opt.load_state_dict(ckpt["actor_opt"])
         agent.critic_opt.load_state_dict(ckpt["critic_opt"])
@@ -429,11 +427,7 @@ def load_checkpoint(path, agent, replay, generators):
         for k, g in generators.items():
             g.set_state(ckpt["generators"][k])
         return ckpt["counters"], ckpt["noise_std"]
-    except pickle.UnpicklingError as e:
-        raise RuntimeError(f"checkpoint {path} cannot be loaded: it is not a file of tensors, numbers and dicts "
-                           f"alone, and loading anything else could run code; refused ({str(e).splitlines()[0]})") from None
-    except Exception as e:
-        raise RuntimeError(f"checkpoint {path} cannot be loaded ({type(e).__name__}: {e})") from None
+    return read_safely(path, restore)
 
 
 def make_plots(logdir, unit_names, trace=None):

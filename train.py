@@ -181,8 +181,38 @@ class NonFiniteLoss(RuntimeError):
     """A loss or metric became NaN/inf: the run stops, keeping the last checkpoint as it is."""
 
 
+def write_atomic(path, ckpt):
+    """torch.save through a temp file and a rename: atomic on POSIX, so a crash mid-write leaves either the old
+    checkpoint or the new one, never half of one."""
+    tmp = Path(str(path) + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+
+
+def read_safely(path, restore):
+    """Load the checkpoint at `path` and hand it to restore(ckpt), whose result is returned; every way this
+    can fail (no file, a truncated or foreign file, wrong sizes) becomes one clear error naming the file.
+
+    weights_only=True: the file may hold tensors, numbers, strings, lists and dicts only. A checkpoint is code
+    otherwise (pickle can call anything on load), and checkpoints get shared. It is loaded onto the CPU first:
+    the replay stays there, and load_state_dict copies weights (and optimisers their state) onto the device
+    of the parameters.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}: the run stopped before its first checkpoint")
+    try:
+        return restore(torch.load(path, map_location="cpu", weights_only=True))
+    except pickle.UnpicklingError as e:   # what weights_only refuses: a pickled callable or class
+        raise RuntimeError(f"checkpoint {path} cannot be loaded: it holds objects other than tensors, numbers, "
+                           f"strings, lists and dicts, and loading those could run code; refused "
+                           f"({str(e).splitlines()[0]})") from None
+    except Exception as e:   # truncated file, wrong sizes, another project's file ...
+        raise RuntimeError(f"checkpoint {path} cannot be loaded ({type(e).__name__}: {e})") from None
+
+
 def save_checkpoint(path, wm, agent, replay, counters, generators):
-    """Everything needed to continue the run, written atomically (temp file + rename)."""
+    """Everything needed to continue the run."""
     ckpt = {
         "wm": wm.state_dict(), "wm_opt": wm.opt.state_dict(),
         "agent": agent.state_dict(), "actor_opt": agent.actor_opt.state_dict(),
@@ -192,21 +222,12 @@ def save_checkpoint(path, wm, agent, replay, counters, generators):
     }
     if torch.cuda.is_available():
         ckpt["cuda_rng"] = torch.cuda.get_rng_state_all()
-    tmp = Path(str(path) + ".tmp")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)   # atomic on POSIX: a crash leaves either the old or the new file, never half
+    write_atomic(path, ckpt)
 
 
 def load_checkpoint(path, wm, agent, replay, generators):
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}: the run stopped before its first checkpoint")
-    try:
-        # onto the CPU first: the replay stays there, and load_state_dict copies the weights (and the
-        # optimisers their state) onto the device of the parameters
-        # weights_only=True: the file may hold tensors, numbers, strings, lists and dicts only. A
-        # checkpoint is code otherwise (pickle can call anything on load), and checkpoints get shared.
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    """Restore what save_checkpoint wrote, in place; returns the counters."""
+    def restore(ckpt):
         wm.load_state_dict(ckpt["wm"])
         wm.opt.load_state_dict(ckpt["wm_opt"])
         agent.load_state_dict(ckpt["agent"])
@@ -219,12 +240,7 @@ def load_checkpoint(path, wm, agent, replay, generators):
         if "cuda_rng" in ckpt and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
         return ckpt["counters"]
-    except pickle.UnpicklingError as e:   # what weights_only refuses: a pickled callable or class
-        raise RuntimeError(f"checkpoint {path} cannot be loaded: it holds objects other than tensors, numbers, "
-                           f"strings, lists and dicts, and loading those could run code; refused "
-                           f"({str(e).splitlines()[0]})") from None
-    except Exception as e:   # truncated file, wrong sizes, another project's file ...
-        raise RuntimeError(f"checkpoint {path} cannot be loaded ({type(e).__name__}: {e})") from None
+    return read_safely(path, restore)
 
 
 def read_metrics(path):
