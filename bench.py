@@ -9,6 +9,8 @@
     python bench.py targets --rung 100000
                                   # the rung table from the committed run logs (results/run_logs/rung/):
                                   # FOCUS and flat on 10-episode evaluations at 100K (or 50K) frames, FOCUS / flat
+    python bench.py targets --rung 100000 --obs pixels
+                                  # the same from pixels (results/run_logs/rung_pixels/, --config tiny_pixels runs)
     python bench.py targets       # the 50K table of the sweep sets (3-episode finals), the defaults' cells
     python bench.py random --tasks cartpole_balance humanoid_stand
                                   # return of uniform random actions on the evaluation seeds (a baseline)
@@ -697,23 +699,34 @@ def bench_targets(args):
 
 # The rungs: FOCUS and its flat variant at the tiny defaults, on 10-episode evaluations, from the run logs in
 # results/run_logs/rung/ (TASK-focus-sSEED.* and TASK-flat-sSEED.*, made by `python train.py --task TASK --steps
-# 100000 --seed SEED [--preference off]`). A run's evaluation at N frames is its rung-N cell: a 100K run's
-# evaluation at 50K is the 50K run of the same seed (evaluations draw nothing from what training draws).
-RUNG_TASKS = ("walker_stand", "cartpole_balance", "reacher_easy", "ball_in_cup_catch", "cheetah_run", "finger_spin")
-# DreamerV3's published proprio returns (danijar/dreamerv3 scores/, as quoted in the issues)
-PUBLISHED = {50_000: {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548, "ball_in_cup_catch": 523},
-             100_000: {"walker_stand": 767, "cartpole_balance": 840, "reacher_easy": 693, "ball_in_cup_catch": 730}}
+# 100000 --seed SEED [--preference off]`), or from pixels in rung_pixels/ (the same names, made with
+# --config tiny_pixels). A run's evaluation at N frames is its rung-N cell: a 100K run's evaluation at 50K is the
+# 50K run of the same seed (evaluations draw nothing from what training draws).
+RUNG_TASKS = {"state": ("walker_stand", "cartpole_balance", "reacher_easy", "ball_in_cup_catch", "cheetah_run",
+                        "finger_spin"),
+              "pixels": ("cartpole_balance", "walker_stand", "ball_in_cup_catch")}
+# Published returns as quoted in the issues: DreamerV3 from proprio and from 64 x 64 images (danijar/dreamerv3
+# scores/, the vision file's 10 seeds), DrQ-v2 from 84 x 84 images (facebookresearch/drqv2 curves/).
+PUBLISHED = {"state": {50_000: {"DreamerV3": {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548,
+                                              "ball_in_cup_catch": 523}},
+                       100_000: {"DreamerV3": {"walker_stand": 767, "cartpole_balance": 840, "reacher_easy": 693,
+                                               "ball_in_cup_catch": 730}}},
+             "pixels": {100_000: {"DreamerV3": {"cartpole_balance": 949, "walker_stand": 909, "ball_in_cup_catch": 884},
+                                  "DrQ-v2": {"cartpole_balance": 987, "walker_stand": 324, "ball_in_cup_catch": 359}}}}
+# What a cell must reach to be bold: from proprio the flat variant DreamerV3's published return; from pixels both
+# variants issue 52's targets (the published vision returns are the goal beyond them).
+PIXEL_TARGETS = {100_000: {"cartpole_balance": 800, "walker_stand": 600, "ball_in_cup_catch": 500}}
 MIN_EVAL_EPISODES = 10
 
 
-def rung_cells(logs, task, variant, steps):
+def rung_cells(folder, task, variant, steps):
     """{seed: (return, minutes)} of the rung: each run's evaluation at `steps` frames if it has at least
     MIN_EVAL_EPISODES episodes, with the run's wall-clock minutes up to the end of that evaluation."""
     import re
     from pathlib import Path
     from train import read_metrics
     out = {}
-    for f in sorted(Path(logs, "rung").glob(f"{task}-{variant}-s*.metrics.jsonl")):
+    for f in sorted(Path(folder).glob(f"{task}-{variant}-s*.metrics.jsonl")):
         seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
         row = next((r for r in read_metrics(f) if r.get("env_steps") == steps and "eval_returns" in r), None)
         if row is not None and len(row["eval_returns"]) >= MIN_EVAL_EPISODES:
@@ -722,29 +735,38 @@ def rung_cells(logs, task, variant, steps):
 
 
 def bench_rung(args):
-    """`bench.py targets --rung N`: the rung-N table of FOCUS and flat, with the random policy and DreamerV3."""
+    """`bench.py targets --rung N [--obs pixels]`: the rung-N table of FOCUS and flat, with the random policy
+    and the published returns."""
     from pathlib import Path
     random_file = Path(args.logs, "rung", "random.json")   # `bench.py random --tasks ... --episodes 10` > it
     random = json.loads(random_file.read_text().splitlines()[-1]) if random_file.exists() else {}
-    published = PUBLISHED.get(args.rung, {})
-    table = [f"`python bench.py targets --rung {args.rung}`: the evaluation return at {args.rung} env frames, each run's "
-             f"on {MIN_EVAL_EPISODES} episodes, mean +- population std over seeds (the seeds in brackets); FOCUS / flat "
-             "+- its standard error (delta method). Bold: flat at or above DreamerV3's published return, FOCUS / flat at "
-             "or above 0.95. Minutes: wall clock per run up to that evaluation (two runs side by side, one thread each, "
-             "unless the log says otherwise).", "",
-             "| task | FOCUS | flat (DreamerV3, same code) | FOCUS / flat | random policy | DreamerV3 published | "
-             "minutes per run (FOCUS / flat) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    published = PUBLISHED[args.obs].get(args.rung, {})
+    if args.obs == "pixels":
+        folder, targets, bold_variants = Path(args.logs, "rung_pixels"), PIXEL_TARGETS.get(args.rung, {}), ("focus", "flat")
+        bold = ("FOCUS and flat at or above the targets (" +
+                ", ".join(f"{t} {x}" for t, x in targets.items()) + "), FOCUS / flat at or above 0.95")
+    else:
+        folder, targets, bold_variants = Path(args.logs, "rung"), published.get("DreamerV3", {}), ("flat",)
+        bold = "flat at or above DreamerV3's published return, FOCUS / flat at or above 0.95"
+    head = [f"{name} published" for name in published]
+    table = [f"`python bench.py targets --rung {args.rung}" + (" --obs pixels" if args.obs == "pixels" else "") +
+             f"`: the evaluation return at {args.rung} env frames, each run's on {MIN_EVAL_EPISODES} episodes, mean "
+             "+- population std over seeds (the seeds in brackets); FOCUS / flat +- its standard error (delta "
+             f"method). Bold: {bold}. Minutes: wall clock per run up to that evaluation (two runs side by side, one "
+             "thread each, unless the log says otherwise).", "",
+             "| task | FOCUS | flat (DreamerV3, same code) | FOCUS / flat | random policy | " + " | ".join(head) +
+             " | minutes per run (FOCUS / flat) |", "| --- " * (6 + len(head)) + "|"]
     out = {}
     for task in args.tasks:
-        cells = {v: rung_cells(args.logs, task, v, args.rung) for v in ("focus", "flat")}
+        cells = {v: rung_cells(folder, task, v, args.rung) for v in ("focus", "flat")}
         if not any(cells.values()):
             continue
         row, minutes = [task], []
         for v in ("focus", "flat"):
             xs = [x for x, _ in cells[v].values()]
             cell = f"{mean_std(xs)} ({', '.join(map(str, cells[v]))})" if xs else "not run"
-            bold = v == "flat" and xs and statistics.fmean(xs) >= published.get(task, math.inf)
-            row.append(f"**{cell}**" if bold else cell)
+            is_bold = v in bold_variants and xs and statistics.fmean(xs) >= targets.get(task, math.inf)
+            row.append(f"**{cell}**" if is_bold else cell)
             minutes.append(f"{statistics.fmean(m for _, m in cells[v].values()):.0f}" if xs else "-")
             if xs:
                 out[f"{task}/{v}"] = {"mean": round(statistics.fmean(xs), 1), "seeds": list(cells[v]),
@@ -758,7 +780,7 @@ def bench_rung(args):
             row.append("")
         rnd = random.get(task)
         row.append(f"{rnd['mean']} +- {rnd['std']}" if rnd else "not measured")
-        row.append(f"about {published[task]}" if task in published else "not quoted")
+        row += [f"about {scores[task]}" if task in scores else "not quoted" for scores in published.values()]
         row.append(" / ".join(minutes))
         table.append("| " + " | ".join(row) + " |")
     print("\n".join(table))
@@ -916,9 +938,11 @@ def main(argv=None):
     p = sub.add_parser("targets", help="the results' headline table (returns, FOCUS / flat ratios) from committed run logs")
     p.add_argument("--logs", default="results/run_logs", help="folder with sweep/, alone/, reacher_eval20/ and rung/")
     p.add_argument("--tasks", nargs="+", default=None, help=f"default: {' '.join(TARGET_TASKS)}; with --rung: "
-                   f"{' '.join(RUNG_TASKS)}")
+                   f"{' '.join(RUNG_TASKS['state'])}, and with --obs pixels {' '.join(RUNG_TASKS['pixels'])}")
     p.add_argument("--rung", type=int, default=0, help="the rung table at this many env frames (50000, 100000) from "
                    "rung/, 10-episode evaluations; 0 = the 50K table of the sweep sets (3-episode finals)")
+    p.add_argument("--obs", default="state", choices=["state", "pixels"],
+                   help="with --rung: the runs from proprio (rung/) or from pixels (rung_pixels/)")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="only these seeds (default: every seed logged)")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
@@ -926,7 +950,7 @@ def main(argv=None):
     p.add_argument("--action_repeat", type=int, default=2)
     args = parser.parse_args(argv)
     if args.command == "targets" and args.tasks is None:
-        args.tasks = list(RUNG_TASKS if args.rung else TARGET_TASKS)
+        args.tasks = list(RUNG_TASKS[args.obs] if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets,
      "fasttd3": bench_fasttd3, "render": bench_render}[args.command](args)

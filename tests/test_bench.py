@@ -215,9 +215,9 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     assert "Seeds 0, 2 only." in lines[0]
 
 
-def rung_log(logs, task, variant, seed, evals, episodes=10):
-    """A run log in logs/rung/: one evaluation row per {frames: (return, wall_s)}, each with `episodes` returns."""
-    d = logs / "rung"
+def rung_log(logs, task, variant, seed, evals, episodes=10, folder="rung"):
+    """A run log in logs/FOLDER/: one evaluation row per {frames: (return, wall_s)}, each with `episodes` returns."""
+    d = logs / folder
     d.mkdir(parents=True, exist_ok=True)
     rows = [{"env_steps": 1_000, "wall_s": 5.0, "episode_return": 3.0}]
     rows += [{"env_steps": f, "wall_s": w, "eval_return_mean": x, "eval_returns": [x] * episodes}
@@ -525,3 +525,28 @@ def test_noreward_runs_with_every_return_zero_and_sees_l_div_move_the_mean(capsy
         assert 0.0 <= t["mean_abs"] <= 1.0 and 0.1 <= t["std"] <= 1.0 and 0.0 <= t["density"] <= 1.0
     grew = lambda trace: trace[-1]["mean_abs"] - trace[0]["mean_abs"]
     assert grew(focus) > 0.1 and abs(grew(plain)) < 0.05, (focus, plain)
+
+
+def test_targets_rung_table_from_pixels_reads_rung_pixels_and_bolds_both_variants_at_the_targets(tmp_path, capsys):
+    """bench.py targets --rung 100000 --obs pixels: the runs of rung_pixels/ only (not the proprio ones of
+    rung/), the random policy of rung/random.json, DreamerV3's vision and DrQ-v2's returns as two columns, and
+    bold for FOCUS and for flat at or above the pixel targets."""
+    logs = tmp_path / "logs"
+    rung_log(logs, "walker_stand", "focus", 0, {100_000: (650.0, 3000.0)}, folder="rung_pixels")
+    rung_log(logs, "walker_stand", "focus", 1, {100_000: (550.0, 3000.0)}, folder="rung_pixels")
+    rung_log(logs, "walker_stand", "flat", 0, {100_000: (500.0, 2400.0)}, folder="rung_pixels")
+    rung_log(logs, "walker_stand", "flat", 1, {100_000: (600.0, 2400.0)}, folder="rung_pixels")
+    rung_log(logs, "cartpole_balance", "flat", 0, {100_000: (900.0, 2400.0)})            # proprio: not read
+    (logs / "rung" / "random.json").write_text(json.dumps({"walker_stand": {"mean": 138.9, "std": 10.0}}))
+    bench.main(["targets", "--logs", str(logs), "--rung", "100000", "--obs", "pixels"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_stand/focus"] == {"mean": 600.0, "seeds": [0, 1], "minutes": 50.0}
+    assert summary["walker_stand/flat"] == {"mean": 550.0, "seeds": [0, 1], "minutes": 40.0}
+    assert not any(k.startswith("cartpole_balance") for k in summary)
+    assert "| DreamerV3 published | DrQ-v2 published |" in next(line for line in lines if line.startswith("| task |"))
+    r, se = bench.ratio_with_error([650.0, 550.0], [500.0, 600.0])
+    row = next(line for line in lines if line.startswith("| walker_stand |"))
+    # FOCUS's 600 reaches walker_stand's target of 600, flat's 550 does not
+    assert row == (f"| walker_stand | **600.0 +- 50.0 (0, 1)** | 550.0 +- 50.0 (0, 1) | **{r:.2f} +- {se:.2f}** | "
+                   "138.9 +- 10.0 | about 909 | about 324 | 50 / 40 |")
