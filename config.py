@@ -96,8 +96,6 @@ class Config:
     # NOTE (not in the paper): the tiny preset's departures from Algorithm 1 line 14 and Eq. 3-5, one line of
     # why each; the code's NOTE at each says more, results/sweep.md has the measurements. Together
     # "resample" and "detach" brought FOCUS's std at the real states down to the flat actor's and its return up.
-    # an experiment (issue 51, ball_in_cup_catch): to be made the default or removed once measured
-    action_clip_grad: str = field(default="straight_through", metadata={"help": "imagination: the gradient of the action's clip to [-1, 1]: straight_through (as if unclipped) | clip (the clipped action's own: zero beyond the edge)"})
     candidate_action: str = field(default="resample", metadata={"help": "imagination, after line 14: keep the chosen candidate's action and next state (Algorithm 1) | resample a fresh action for its prompt"})
     div_std: str = field(default="detach", metadata={"help": "the std in L_div's KLs: grad (Eq. 3 literally) | detach (L_div moves the means only)"})
     # the literal sums grow with N_c^2 * D and swamped the normalised return
@@ -177,7 +175,6 @@ CHOICES = {
     "div_cst_norm": ("mean", "sum"),
     "div_std": ("grad", "detach"),
     "candidate_action": ("keep", "resample"),
-    "action_clip_grad": ("straight_through", "clip"),
 }
 
 

@@ -355,19 +355,19 @@ class InteractionPolicy(nn.Module):
         # END ASSIGNMENT preference_policy
 
 
-def sample_action(mean, std, generator=None, clip_grad="straight_through"):
+def sample_action(mean, std, generator=None):
     """Reparameterised Normal sample (rsample), clipped to [-1, 1] as the environment does.
 
         a = clip(mean + std * eps, -1, 1),   eps ~ N(0, 1)
 
-    NOTE (not in the paper): with clip_grad "straight_through" the clip passes the gradient as if the sample
-    were not clipped; the value is the clipped action that the world model and the environment see. "clip"
-    (--action_clip_grad, an experiment on ball_in_cup_catch, results/sweep.md) is the clipped action's own
-    gradient: zero for a sample beyond the edge, since moving the mean or std does not move the action executed.
+    NOTE (not in the paper): the clip passes the gradient as if the sample were not clipped (straight through);
+    the value is the clipped action that the world model and the environment see. The clipped action's own
+    gradient (zero for a sample beyond the edge) was measured on ball_in_cup_catch and reacher_easy and not
+    taken: over five seeds it did not raise FOCUS on ball_in_cup_catch, and on one seed the mean saturated at the
+    first catches and never came back, since beyond the edge the return has no gradient to pull it with
+    (results/sweep.md).
     """
     a = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)
-    if clip_grad == "clip":
-        return a.clamp(-1.0, 1.0)
     return a + (a.clamp(-1.0, 1.0) - a).detach()
 
 
@@ -460,7 +460,7 @@ class Focus(nn.Module):
             u, u_units, probs = self.sample_prompts(s_t, generator, n=N_c)   # line 10: u [N_c, N, D]
             # line 11: [N_c, N, D]; s_t [N, F] is shared by the N_c prompts (broadcast inside the policy)
             mean, std = (x.expand(N_c, *x.shape[-2:]) for x in self.policy(s_t, u))
-            action = sample_action(mean, std, generator, self.cfg.action_clip_grad)   # [N_c, N, D]
+            action = sample_action(mean, std, generator)   # [N_c, N, D]
             if t == 0:
                 first = {"mean": mean, "std": std, "u": u, "u_units": u_units, "probs": probs}
                 if u is not None and N_c > 1:                           # line 13, first step only
@@ -485,7 +485,7 @@ class Focus(nn.Module):
                     # tests/test_focus.py). Here line 14 chooses the prompt, and the trajectory goes on with a
                     # fresh action of that prompt's policy (with --div_std detach it brought the std at the
                     # real states down to the flat actor's: results/sweep.md).
-                    action = sample_action(take(mean, best), take(std, best), generator, self.cfg.action_clip_grad)
+                    action = sample_action(take(mean, best), take(std, best), generator)
                     state = wm.rssm.imagine_step(state, action, generator)                  # [N, ...]
                 else:   # Algorithm 1: the kept candidate's step, again with gradient, on its drawn z
                     state = wm.rssm.imagine_step(state, take(action, best), sample=take(nxt["stoch"], best))

@@ -135,8 +135,7 @@ def test_every_field_is_a_flag(tmp_path):
     """Give every Config field a non-default value on the command line; each must land in the Config."""
     strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
                    preference="off", prompt_sampler="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
-                   div_cst_norm="sum", candidate_action="keep", div_std="grad", collect="planner",
-                   action_clip_grad="clip")
+                   div_cst_norm="sum", candidate_action="keep", div_std="grad", collect="planner")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:
@@ -173,7 +172,7 @@ def test_help_lists_every_field(capsys):
 
 REMOVED_FLAGS = ("shared_noise", "div_cst_prompt_grad", "prompt_input_init", "div_cst_indicator",
                  "div_cst_gate_by", "repval_scale", "actor_baseline", "smc_temp", "smc_retnorm", "smc_shared_noise",
-                 "smc_resample")
+                 "smc_resample", "action_clip_grad")
 
 
 def test_help_mentions_no_removed_flag(capsys):

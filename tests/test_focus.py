@@ -938,7 +938,7 @@ def test_imagine_matches_a_literal_loop_over_starts_and_candidates(monkeypatch):
     (Focus.update takes them per prompt pair and dimension)."""
     monkeypatch.setattr(RSSM, "_sample", mode_sample)
     monkeypatch.setattr(focus, "straight_through_bernoulli", binary_prompts)
-    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None, clip_grad=None: mean)
+    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None: mean)
     units = [[0], [1, 2]]
     cfg = small_cfg(horizon=3, n_c=4)
     torch.manual_seed(0)
@@ -1003,8 +1003,8 @@ def test_resampled_candidate_action_continues_from_a_fresh_action_of_the_chosen_
     drawn = []
     real_sample_action = focus.sample_action
     monkeypatch.setattr(focus, "sample_action",
-                        lambda mean, std, generator=None, clip_grad="straight_through":
-                        drawn.append(real_sample_action(mean, std, generator, clip_grad))
+                        lambda mean, std, generator=None:
+                        drawn.append(real_sample_action(mean, std, generator))
                         or drawn[-1])
     cfg = small_cfg(horizon=1, candidate_action="resample")
     wm, agent, post = make_models(cfg)
@@ -1069,48 +1069,6 @@ def test_sample_action_executes_the_clipped_sample_and_passes_its_gradient_strai
     a.sum().backward()
     torch.testing.assert_close(mean.grad, torch.ones(N, 1))
     torch.testing.assert_close(std.grad, eps)                              # not 0 beyond the edge
-
-
-@pytest.mark.parametrize("clip_grad", ["straight_through", "clip"])
-def test_sample_action_gradient_of_the_clip_against_the_closed_form(clip_grad):
-    """a = clip(m + s * eps, -1, 1). Both modes execute the same clipped action; they differ in its gradient.
-
-    For the executed action's expectation, with l = (-1 - m) / s and h = (1 - m) / s (phi, Phi: the standard
-    Normal's density and CDF):  d E[a] / d m = Phi(h) - Phi(l),   d E[a] / d s = phi(l) - phi(h)
-    (d a / d s = eps inside the box, 0 beyond it). "clip" is that derivative; "straight_through" is the
-    unclipped sample's, d / d m = 1 and d / d s = E[eps] = 0, whatever the share of samples beyond the edge."""
-    N, m0, s0 = 200_000, 0.9, 0.6
-    mean = torch.full((N, 1), m0, requires_grad=True)
-    std = torch.full((N, 1), s0, requires_grad=True)
-    g = torch.Generator().manual_seed(0)
-    a = focus.sample_action(mean, std, g, clip_grad)
-    raw = mean + std * torch.randn(N, 1, generator=torch.Generator().manual_seed(0))   # the same draw, unclipped
-    torch.testing.assert_close(a, raw.clamp(-1, 1))                    # the executed action, either way
-    a.mean().backward()
-    d_mean, d_std = mean.grad.sum().item(), std.grad.sum().item()
-    phi = lambda x: math.exp(-x * x / 2) / math.sqrt(2 * math.pi)
-    Phi = lambda x: 0.5 * (1 + math.erf(x / math.sqrt(2)))
-    lo, hi = (-1 - m0) / s0, (1 - m0) / s0
-    if clip_grad == "clip":
-        assert d_mean == pytest.approx(Phi(hi) - Phi(lo), abs=5e-3)      # 0.57: the share of samples inside
-        assert d_std == pytest.approx(phi(lo) - phi(hi), abs=5e-3)       # -0.39: a wider std only loses
-    else:
-        assert d_mean == pytest.approx(1.0)
-        assert abs(d_std) < 5e-3                                         # E[eps] = 0: no sign of the clip
-
-
-@pytest.mark.parametrize("clip_grad", ["straight_through", "clip"])
-def test_imagine_samples_every_action_with_the_configured_clip_gradient(monkeypatch, clip_grad):
-    """Both of imagine's sample_action calls (the N_c candidates, the kept prompt's fresh action) use
-    cfg.action_clip_grad."""
-    seen = []
-    real = focus.sample_action
-    monkeypatch.setattr(focus, "sample_action", lambda mean, std, generator=None, clip_grad="straight_through":
-                        seen.append((mean.dim(), clip_grad)) or real(mean, std, generator, clip_grad))
-    cfg = small_cfg(action_clip_grad=clip_grad, candidate_action="resample")
-    wm, agent, post = make_models(cfg)
-    agent.imagine(wm, flat_start(post), torch.Generator().manual_seed(0))
-    assert seen == [(3, clip_grad), (2, clip_grad)] * cfg.horizon
 
 
 @pytest.mark.actor_loss
