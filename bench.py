@@ -169,7 +169,7 @@ def bench_throughput(args):
     print(f"{'size':>6} {'obs':>7} {'B x T':>7} {'starts':>7} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'updates/s':>10}")
     for name in args.sizes:
         cfg = Config(**{**PRESETS[name], "device": args.device, "compile": args.compile})
-        obs_shape = (3, 64, 64) if cfg.obs == "pixels" else (67,)
+        obs_shape = (3, cfg.size, cfg.size) if cfg.obs == "pixels" else (67,)
         torch.manual_seed(0)
         wm, agent = build(cfg, obs_shape, 21, args.device)
         replay = fake_replay(obs_shape, 21)
