@@ -118,6 +118,10 @@ def c51_projection(probs, reward, discount, support):
         b_j = (T z_j - z_0) / dz,   l = floor(b_j),   m_l += p_j (1 - (b_j - l)),   m_{l+1} += p_j (b_j - l)
 
     (all of p_j to m_l when b_j lands on an atom). probs [B, K], reward [B], discount [B], support [K] -> m [B, K].
+
+    NOTE (not FastTD3's code): when b_j lands exactly on an inner atom, FastTD3's projection moves l down and u
+    up by one and so gives p_j to each of the two neighbours (twice its mass, the mean kept); here p_j stays on
+    the atom, as in C51's algorithm. It matters only where T z_j hits an atom exactly (e.g. a terminal's reward).
     """
     # BEGIN ASSIGNMENT c51_projection
     K = support.shape[0]
@@ -236,6 +240,8 @@ class TransitionReplay:
         self.full = self.full or self.pos == 0
 
     def sample(self, batch, generator):
+        """batch transitions, each from a uniform env and step (FastTD3 takes batch / N from every env: the same
+        in expectation)."""
         filled = self.capacity if self.full else self.pos
         env = torch.randint(self.n, (batch,), generator=generator)
         t = torch.randint(filled, (batch,), generator=generator)
@@ -498,7 +504,8 @@ def train(cfg, resume=False):
         while counters["env_steps"] < cfg.steps:
             agent.norm.update(obs.to(device))
             # FastTD3 acts with its policy from the first step: its small output layer starts the actions near 0,
-            # so the noise explores. (The clipped action is what the env executes, and what the replay keeps.)
+            # so the noise explores. (The clipped action is what the env executes, and what the replay keeps, so the
+            # critics learn Q of the executed action; FastTD3 keeps the unclipped actor output plus noise.)
             action, _ = agent.act(obs.to(device), noise_std.to(device), generators["model"])
             action = action.cpu()
             next_obs, reward, done, infos = env.step(action)
