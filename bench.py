@@ -720,8 +720,9 @@ MIN_EVAL_EPISODES = 10
 
 
 def rung_cells(folder, task, variant, steps):
-    """{seed: (return, minutes)} of the rung: each run's evaluation at `steps` frames if it has at least
-    MIN_EVAL_EPISODES episodes, with the run's wall-clock minutes up to the end of that evaluation."""
+    """{seed: (return, minutes, alone)} of the rung: each run's evaluation at `steps` frames if it has at least
+    MIN_EVAL_EPISODES episodes, with the run's wall-clock minutes up to the end of that evaluation and whether it
+    ran alone (more than one torch thread in its log; runs side by side have one each, older logs no entry)."""
     import re
     from pathlib import Path
     from train import read_metrics
@@ -730,7 +731,7 @@ def rung_cells(folder, task, variant, steps):
         seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
         row = next((r for r in read_metrics(f) if r.get("env_steps") == steps and "eval_returns" in r), None)
         if row is not None and len(row["eval_returns"]) >= MIN_EVAL_EPISODES:
-            out[seed] = (row["eval_return_mean"], row["wall_s"] / 60)
+            out[seed] = (row["eval_return_mean"], row["wall_s"] / 60, row.get("threads", 1) > 1)
     return dict(sorted(out.items()))
 
 
@@ -752,8 +753,8 @@ def bench_rung(args):
     table = [f"`python bench.py targets --rung {args.rung}" + (" --obs pixels" if args.obs == "pixels" else "") +
              f"`: the evaluation return at {args.rung} env frames, each run's on {MIN_EVAL_EPISODES} episodes, mean "
              "+- population std over seeds (the seeds in brackets); FOCUS / flat +- its standard error (delta "
-             f"method). Bold: {bold}. Minutes: wall clock per run up to that evaluation (two runs side by side, one "
-             "thread each, unless the log says otherwise).", "",
+             f"method). Bold: {bold}. Minutes: wall clock per run up to that evaluation, the mean of the runs that went "
+             "two side by side at one thread each; a run alone on the machine (two threads) is given apart.", "",
              "| task | FOCUS | flat (DreamerV3, same code) | FOCUS / flat | random policy | " + " | ".join(head) +
              " | minutes per run (FOCUS / flat) |", "| --- " * (6 + len(head)) + "|"]
     out = {}
@@ -763,15 +764,19 @@ def bench_rung(args):
             continue
         row, minutes = [task], []
         for v in ("focus", "flat"):
-            xs = [x for x, _ in cells[v].values()]
+            xs = [x for x, _, _ in cells[v].values()]
             cell = f"{mean_std(xs)} ({', '.join(map(str, cells[v]))})" if xs else "not run"
             is_bold = v in bold_variants and xs and statistics.fmean(xs) >= targets.get(task, math.inf)
             row.append(f"**{cell}**" if is_bold else cell)
-            minutes.append(f"{statistics.fmean(m for _, m in cells[v].values()):.0f}" if xs else "-")
+            beside = [m for _, m, alone in cells[v].values() if not alone]
+            alone = [f"{m:.0f} alone (s{seed})" for seed, (_, m, lone) in cells[v].items() if lone]
+            minutes.append(", ".join(([f"{statistics.fmean(beside):.0f}"] if beside else []) + alone) or "-")
             if xs:
                 out[f"{task}/{v}"] = {"mean": round(statistics.fmean(xs), 1), "seeds": list(cells[v]),
-                                      "minutes": round(statistics.fmean(m for _, m in cells[v].values()), 1)}
-        a, b = ([x for x, _ in cells[v].values()] for v in ("focus", "flat"))
+                                      "minutes": round(statistics.fmean(beside), 1) if beside else None}
+                if alone:
+                    out[f"{task}/{v}"]["minutes_alone"] = {s: round(m, 1) for s, (_, m, lone) in cells[v].items() if lone}
+        a, b = ([x for x, _, _ in cells[v].values()] for v in ("focus", "flat"))
         if len(a) >= 2 and len(b) >= 2:
             r, se = ratio_with_error(a, b)
             row.append(f"**{r:.2f} +- {se:.2f}**" if r >= 0.95 else f"{r:.2f} +- {se:.2f}")

@@ -410,7 +410,8 @@ class RunLog:
         row = {"step": c["updates"], "env_steps": c["env_steps"], "wall_s": now - self.start_wall,
                "fps": (c["env_steps"] - self.last[1]) / max(now - self.last[0], 1e-9),
                "fps_run": (c["env_steps"] - self.start_steps) / max(now - self.session_start, 1e-9),
-               "episodes": c["episodes"], "replay_steps": len(self.replay)}
+               "episodes": c["episodes"], "replay_steps": len(self.replay),
+               "threads": torch.get_num_threads()}   # 1: a run beside another, as our timed runs go
         if self.updates:
             row.update(mean_metrics(self.updates))
             row["updates_per_s"] = len(self.updates) / max(now - self.last[0], 1e-9)

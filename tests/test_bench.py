@@ -215,13 +215,16 @@ def test_targets_table_from_committed_logs(tmp_path, capsys):
     assert "Seeds 0, 2 only." in lines[0]
 
 
-def rung_log(logs, task, variant, seed, evals, episodes=10, folder="rung"):
-    """A run log in logs/FOLDER/: one evaluation row per {frames: (return, wall_s)}, each with `episodes` returns."""
+def rung_log(logs, task, variant, seed, evals, episodes=10, folder="rung", threads=None):
+    """A run log in logs/FOLDER/: one evaluation row per {frames: (return, wall_s)}, each with `episodes` returns
+    (and the torch threads it ran with, if given: older logs have no entry)."""
     d = logs / folder
     d.mkdir(parents=True, exist_ok=True)
     rows = [{"env_steps": 1_000, "wall_s": 5.0, "episode_return": 3.0}]
     rows += [{"env_steps": f, "wall_s": w, "eval_return_mean": x, "eval_returns": [x] * episodes}
              for f, (x, w) in evals.items()]
+    for row in rows if threads else []:
+        row["threads"] = threads
     (d / f"{task}-{variant}-s{seed}.metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
@@ -257,6 +260,24 @@ def test_targets_rung_table_reads_each_runs_evaluation_at_the_rung(tmp_path, cap
     assert summary["ball_in_cup_catch/focus"] == {"mean": 900.0, "seeds": [0], "minutes": 25.0}
     row = next(line for line in lines if line.startswith("| ball_in_cup_catch |"))
     assert row == "| ball_in_cup_catch | 900.0 (0) | not run |  | not measured | about 523 | 25 / - |"
+
+
+def test_targets_rung_table_gives_the_minutes_of_a_run_alone_apart(tmp_path, capsys):
+    """A run with two torch threads in its log ran alone on the machine: its minutes are not averaged with the
+    runs side by side (one thread each) but given apart, with its seed."""
+    logs = tmp_path / "logs"
+    rung_log(logs, "walker_stand", "focus", 0, {100_000: (950.0, 2520.0)}, threads=2)
+    rung_log(logs, "walker_stand", "focus", 1, {100_000: (900.0, 3000.0)}, threads=1)
+    rung_log(logs, "walker_stand", "focus", 2, {100_000: (800.0, 2400.0)})
+    rung_log(logs, "walker_stand", "flat", 0, {100_000: (850.0, 1800.0)}, threads=2)
+    bench.main(["targets", "--logs", str(logs), "--rung", "100000"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_stand/focus"] == {"mean": 883.3, "seeds": [0, 1, 2], "minutes": 45.0,
+                                             "minutes_alone": {"0": 42.0}}
+    assert summary["walker_stand/flat"] == {"mean": 850.0, "seeds": [0], "minutes": None, "minutes_alone": {"0": 30.0}}
+    row = next(line for line in lines if line.startswith("| walker_stand |"))
+    assert row.endswith("| 45, 42 alone (s0) / 30 alone (s0) |")
 
 
 def test_targets_reports_the_defaults_cells_with_their_seeds(tmp_path, capsys):

@@ -33,8 +33,8 @@ import config  # noqa: E402
 import train  # noqa: E402
 from replay import Replay  # noqa: E402
 
-# metrics.jsonl keys that measure time, not computation
-TIMINGS = {"wall_s", "fps", "fps_run", "updates_per_s", "ms_wm_update", "ms_ac_update"}
+# metrics.jsonl keys that measure time or how the machine ran it, not computation
+TIMINGS = {"wall_s", "fps", "fps_run", "updates_per_s", "ms_wm_update", "ms_ac_update", "threads"}
 # the short run: the tiny preset's networks and losses, small budgets and short episodes
 # (recorded when one evaluation episode was the default: --eval_episodes 1 keeps that evaluation)
 RUN = ["--task", "cartpole_balance", "--steps", "800", "--prefill", "400", "--episode_frames", "200",
