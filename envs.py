@@ -77,6 +77,17 @@ RENDER_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
 RENDER_OFFSAMPLES = 0   # multisamples of the offscreen buffer (the models ask for 4)
 
 
+def scene_renderer(model, side):
+    """A mujoco.Renderer of side x side images with the scene settings above (for MyoSuite's models, which
+    dm_control's physics.render does not draw): the same images as physics.render(..., RENDER_FLAGS)."""
+    import mujoco  # installed with dm_control
+    model.vis.quality.offsamples = RENDER_OFFSAMPLES   # before the renderer makes its offscreen buffer
+    renderer = mujoco.Renderer(model, side, side)
+    for flag, on in RENDER_FLAGS.items():            # kept by the scene across update_scene calls
+        renderer.scene.flags[getattr(mujoco.mjtRndFlag, f"mjRND_{flag.upper()}")] = on
+    return renderer
+
+
 def list_tasks():
     """All task names, sorted: every DMC suite task as 'domain_task' (e.g. 'humanoid_walk') and the
     MyoSuite tasks of MYO_TASKS (listed whether or not myosuite is installed)."""
@@ -525,9 +536,8 @@ class MyoEnv:
     def render(self, size=None):
         """RGB image of the current state from a side camera (_MYO_CAMERA): uint8 tensor [size, size, 3]."""
         def render_side(side):
-            import mujoco  # installed with dm_control; only the renderer is needed here
             if side not in self._renderers:
-                self._renderers[side] = mujoco.Renderer(self.model, side, side)
+                self._renderers[side] = scene_renderer(self.model, side)
             renderer = self._renderers[side]
             renderer.update_scene(self.data, camera=_MYO_CAMERA[self.task])
             return renderer.render()  # array (side, side, 3), a fresh copy

@@ -123,6 +123,23 @@ def test_images_are_rendered_without_shadows_reflections_and_skybox():
     assert torch.equal(obs, again)                                      # the same seed, the same image
 
 
+def test_scene_renderer_draws_what_the_pixel_observations_show():
+    """envs.scene_renderer (MyoSuite's images) applies the same scene settings as the DMC pixel observations: on a
+    DMC model it draws the observation's image, and a renderer without them does not."""
+    import mujoco
+    env = envs.make_env("walker_walk", obs="pixels", size=64, seed=3)
+    obs = env.reset()
+    physics = env.dmc.physics
+    renderer = envs.scene_renderer(physics.model.ptr, 64)
+    for _ in range(2):                                                   # the flags survive update_scene
+        renderer.update_scene(physics.data.ptr, camera=env.camera)
+        assert torch.equal(torch.as_tensor(renderer.render()).permute(2, 0, 1), obs)
+    plain = mujoco.Renderer(physics.model.ptr, 64, 64)                  # MuJoCo's scene defaults
+    plain.update_scene(physics.data.ptr, camera=env.camera)
+    assert not torch.equal(torch.as_tensor(plain.render()).permute(2, 0, 1), obs)
+    renderer.close(), plain.close()
+
+
 def test_quadruped_renders_from_camera_2():
     env = envs.make_env("quadruped_walk", obs="pixels", size=64)
     obs = env.reset()
