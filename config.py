@@ -178,6 +178,13 @@ CHOICES = {
 }
 
 
+# The experiment flags that were measured and not taken (results/sweep.md), each with the value whose code stayed:
+# a run made before a removal loads if it ran that code, and says which flag it needs if it did not.
+REMOVED = {"shared_noise": False, "div_cst_prompt_grad": "both", "prompt_input_init": "torch",
+           "div_cst_indicator": "st", "div_cst_gate_by": "spread", "repval_scale": 0.0, "actor_baseline": False,
+           "smc_temp": 1.0, "smc_retnorm": False, "smc_shared_noise": False, "smc_resample": False,
+           "action_clip_grad": "straight_through"}
+
 # image sides the CNNs take (world_model.cnn_stages): halved stage by stage down to 4 x 4
 PIXEL_SIZES = (16, 32, 64, 128)
 
@@ -363,10 +370,16 @@ def save_config(cfg: Config, path) -> None:
 
 
 def load_config(path) -> Config:
-    """config.json -> Config. Unknown keys or wrong types raise ValueError; missing keys keep defaults."""
+    """config.json -> Config. Unknown keys or wrong types raise ValueError; missing keys keep defaults; a removed
+    flag (REMOVED) is dropped at the value whose code stayed and raises ValueError at any other."""
     d = json.loads(Path(path).read_text())
     if not isinstance(d, dict):
         raise ValueError(f"{path}: expected a JSON object")
+    for k in [k for k in d if k in REMOVED]:
+        if d[k] != REMOVED[k]:
+            raise ValueError(f"{path}: this run used {k}={d[k]!r}, an experiment that was removed since "
+                             f"(results/sweep.md); `git log -S {k}` finds the commits that still have it")
+        del d[k]                                     # the code it ran is today's
     types = {f.name: f.type for f in dataclasses.fields(Config)}
     unknown = sorted(set(d) - set(types))
     if unknown:

@@ -384,10 +384,7 @@ def test_every_sweep_set_still_runs_what_its_committed_logs_ran():
     fields = ("train_ratio", "imag_starts", "div_cst_retnorm", "div_std", "candidate_action", "wm_lr", "actor_lr",
               "critic_lr", "gamma", "horizon", "preference", "planner", "collect", "n_c", "div_cst_gate")
     # the knobs that were measured and not taken, at the value whose code stayed: a set's logs ran that code
-    removed = {"action_clip_grad": "straight_through", "shared_noise": False, "div_cst_prompt_grad": "both",
-               "prompt_input_init": "torch", "div_cst_indicator": "st", "div_cst_gate_by": "spread", "repval_scale": 0.0,
-               "actor_baseline": False, "smc_temp": 1.0, "smc_retnorm": False, "smc_shared_noise": False,
-               "smc_resample": False}
+    removed = config.REMOVED
     logs = Path(__file__).resolve().parent.parent / "results" / "run_logs"
     checked = 0
     for path in sorted([*(logs / "sweep").glob("*-50k-s*.config.json"), *(logs / "alone").glob("*-50k-s*.config.json")]):

@@ -170,11 +170,6 @@ def test_help_lists_every_field(capsys):
         assert f.metadata["help"], f"field {f.name} has no help string"
 
 
-REMOVED_FLAGS = ("shared_noise", "div_cst_prompt_grad", "prompt_input_init", "div_cst_indicator",
-                 "div_cst_gate_by", "repval_scale", "actor_baseline", "smc_temp", "smc_retnorm", "smc_shared_noise",
-                 "smc_resample", "action_clip_grad")
-
-
 def test_help_mentions_no_removed_flag(capsys):
     """`python train.py --help` names none of the removed experiment flags, nor the old --prompt or div_std unit."""
     with pytest.raises(SystemExit) as e:
@@ -182,7 +177,7 @@ def test_help_mentions_no_removed_flag(capsys):
     assert e.value.code == 0
     out = " ".join(capsys.readouterr().out.split())                 # argparse wraps lines: undo it
     assert "--prompt_sampler" in out and "--div_std" in out        # the help was captured
-    for name in REMOVED_FLAGS:
+    for name in config.REMOVED:
         assert name not in out, name
     assert not re.search(r"--prompt(?!_sampler)\b", out)            # renamed to --prompt_sampler
     assert "| unit" not in out and "unit (std 1" not in out        # div_std's removed value
@@ -296,6 +291,19 @@ def test_load_config_rejects_unknown_keys_and_bad_types(tmp_path):
         load_config(path)
     path.write_text(json.dumps({"gamma": 1}))  # an int for a float field is fine
     assert load_config(path).gamma == 1.0
+
+
+def test_load_config_of_a_run_made_before_a_flag_was_removed(tmp_path):
+    """A removed experiment flag in an old config.json: at the value whose code stayed (config.REMOVED) the run
+    loads as today's defaults; at any other it is a ValueError that names the flag, its value and where to look."""
+    path = tmp_path / "config.json"
+    for name, kept in config.REMOVED.items():
+        assert name not in {f.name for f in dataclasses.fields(Config)}, name
+        path.write_text(json.dumps({**dataclasses.asdict(Config(steps=1234)), name: kept}))
+        assert load_config(path) == Config(steps=1234)
+    path.write_text(json.dumps({**dataclasses.asdict(Config()), "action_clip_grad": "clip"}))
+    with pytest.raises(ValueError, match="action_clip_grad='clip'.*removed.*git log -S action_clip_grad"):
+        load_config(path)
 
 
 def test_resume_uses_saved_config_then_flags(tmp_path, capsys):
