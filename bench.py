@@ -769,13 +769,14 @@ def bench_rung(args):
             is_bold = v in bold_variants and xs and statistics.fmean(xs) >= targets.get(task, math.inf)
             row.append(f"**{cell}**" if is_bold else cell)
             beside = [m for _, m, alone in cells[v].values() if not alone]
-            alone = [f"{m:.0f} alone (s{seed})" for seed, (_, m, lone) in cells[v].items() if lone]
-            minutes.append(", ".join(([f"{statistics.fmean(beside):.0f}"] if beside else []) + alone) or "-")
+            alone = {seed: m for seed, (_, m, lone) in cells[v].items() if lone}
+            minutes.append(", ".join(([f"{statistics.fmean(beside):.0f}"] if beside else []) +
+                                     [f"{m:.0f} alone (s{seed})" for seed, m in alone.items()]) or "-")
             if xs:
                 out[f"{task}/{v}"] = {"mean": round(statistics.fmean(xs), 1), "seeds": list(cells[v]),
                                       "minutes": round(statistics.fmean(beside), 1) if beside else None}
                 if alone:
-                    out[f"{task}/{v}"]["minutes_alone"] = {s: round(m, 1) for s, (_, m, lone) in cells[v].items() if lone}
+                    out[f"{task}/{v}"]["minutes_alone"] = {seed: round(m, 1) for seed, m in alone.items()}
         a, b = ([x for x, _, _ in cells[v].values()] for v in ("focus", "flat"))
         if len(a) >= 2 and len(b) >= 2:
             r, se = ratio_with_error(a, b)

@@ -363,9 +363,8 @@ def sample_action(mean, std, generator=None):
     NOTE (not in the paper): the clip passes the gradient as if the sample were not clipped (straight through);
     the value is the clipped action that the world model and the environment see. The clipped action's own
     gradient (zero for a sample beyond the edge) was measured on ball_in_cup_catch and reacher_easy and not
-    taken: over five seeds it did not raise FOCUS on ball_in_cup_catch, and on one seed the mean saturated at the
-    first catches and never came back, since beyond the edge the return has no gradient to pull it with
-    (results/sweep.md).
+    taken: over five seeds it did not raise FOCUS on ball_in_cup_catch, and one seed failed with it where the
+    defaults learned (results/sweep.md).
     """
     a = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)
     return a + (a.clamp(-1.0, 1.0) - a).detach()

@@ -411,7 +411,7 @@ class RunLog:
                "fps": (c["env_steps"] - self.last[1]) / max(now - self.last[0], 1e-9),
                "fps_run": (c["env_steps"] - self.start_steps) / max(now - self.session_start, 1e-9),
                "episodes": c["episodes"], "replay_steps": len(self.replay),
-               "threads": torch.get_num_threads()}   # 1: a run beside another, as our timed runs go
+               "threads": torch.get_num_threads()}   # torch threads: 1 beside another run, 2 alone (bench.py)
         if self.updates:
             row.update(mean_metrics(self.updates))
             row["updates_per_s"] = len(self.updates) / max(now - self.last[0], 1e-9)
