@@ -225,7 +225,6 @@ def bench_render(args):
     mujoco.Renderer made once and reused, per size and scene setting, after a warm-up; one image of each setting
     at 64x64 (upscaled 4x, nearest) in --images."""
     import cv2
-    import mujoco
     from pathlib import Path
     out, images = {}, Path(args.images)
     images.mkdir(parents=True, exist_ok=True)
@@ -243,10 +242,7 @@ def bench_render(args):
             render = lambda: physics.render(size, size, camera_id=env.camera, render_flag_overrides=flags)
             cells.append(median_ms(render, args.frames))
             out[f"{name}/{size}"] = round(cells[-1], 2)
-        # mujoco's own Renderer, reused: the same scene flags on its scene
-        renderer = mujoco.Renderer(physics.model.ptr, 64, 64)
-        for flag, on in flags.items():
-            renderer.scene.flags[getattr(mujoco.mjtRndFlag, f"mjRND_{flag.upper()}")] = on
+        renderer = envs.scene_renderer(physics.model.ptr, 64, flags, samples)   # mujoco's own, reused
         def draw():
             renderer.update_scene(physics.data.ptr, camera=env.camera)
             return renderer.render()

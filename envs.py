@@ -77,13 +77,14 @@ RENDER_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
 RENDER_OFFSAMPLES = 0   # multisamples of the offscreen buffer (the models ask for 4)
 
 
-def scene_renderer(model, side):
+def scene_renderer(model, side, flags=RENDER_FLAGS, offsamples=RENDER_OFFSAMPLES):
     """A mujoco.Renderer of side x side images with the scene settings above (for MyoSuite's models, which
-    dm_control's physics.render does not draw): the same images as physics.render(..., RENDER_FLAGS)."""
+    dm_control's physics.render does not draw): the same images as physics.render(..., RENDER_FLAGS).
+    bench.py render passes other flags and multisampling to time them."""
     import mujoco  # installed with dm_control
-    model.vis.quality.offsamples = RENDER_OFFSAMPLES   # before the renderer makes its offscreen buffer
+    model.vis.quality.offsamples = offsamples   # before the renderer makes its offscreen buffer
     renderer = mujoco.Renderer(model, side, side)
-    for flag, on in RENDER_FLAGS.items():            # kept by the scene across update_scene calls
+    for flag, on in flags.items():              # kept by the scene across update_scene calls
         renderer.scene.flags[getattr(mujoco.mjtRndFlag, f"mjRND_{flag.upper()}")] = on
     return renderer
 
