@@ -223,7 +223,8 @@ RENDER_SETTINGS = {   # name -> (render_flag_overrides, offscreen multisamples: 
 def bench_render(args):
     """Median ms per frame of physics.render (dm_control's, which keeps its renderer between calls) and of a
     mujoco.Renderer made once and reused, per size and scene setting, after a warm-up; one image of each setting
-    at 64x64 (upscaled 4x, nearest) in --images."""
+    at 64x64 (upscaled 4x, nearest) in --images. Then the pixel observation (envs.supersampled) per size, with an image
+    of it and of the plain render at each size."""
     import cv2
     from pathlib import Path
     out, images = {}, Path(args.images)
@@ -255,6 +256,22 @@ def bench_render(args):
         renderer.close()
         env.close()
         print(f"{name:>36} " + " ".join(f"{c:7.1f}" for c in cells[:-1]) + f" {cells[-1]:12.1f}")
+    # the pixel observation: the envs.py setting at twice the side, 2 x 2 means (envs.supersampled); an image of it
+    # and of the plain render beside it at each size, to see what the supersampling keeps
+    env = envs.make_env(args.task, seed=0)
+    env.reset()
+    for _ in range(20):
+        env.step(torch.zeros(env.action_dim))
+    save = lambda image, name: cv2.imwrite(str(images / f"{args.task}_{name}.png"), cv2.cvtColor(
+        cv2.resize(image.numpy(), (256, 256), interpolation=cv2.INTER_NEAREST), cv2.COLOR_RGB2BGR))
+    cells = []
+    for size in args.sizes:
+        cells.append(median_ms(lambda: envs.supersampled(env.render, size), args.frames))
+        out[f"observation/{size}"] = round(cells[-1], 2)
+        save(env.render(size), f"{size}_plain")
+        save(envs.supersampled(env.render, size).permute(1, 2, 0), f"{size}_supersampled")
+    env.close()
+    print(f"{'observation (2x side, 2x2 means)':>36} " + " ".join(f"{c:7.1f}" for c in cells))
     print(json.dumps(out))
 
 

@@ -77,6 +77,18 @@ RENDER_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
 RENDER_OFFSAMPLES = 0   # multisamples of the offscreen buffer (the models ask for 4)
 
 
+def supersampled(render, size):
+    """A pixel observation: uint8 [3, size, size], the mean of each 2 x 2 block of render(2 * size) [2S, 2S, 3].
+
+    NOTE (not in the paper): without multisampling, parts thinner than a pixel (ball_in_cup's cup walls and
+    string, cartpole's rail) fall between the pixel centres and vanish at 32 x 32, the size the pixel preset
+    trains at: the cup of ball_in_cup_catch breaks into a few dots. Four samples per pixel keep them, and at
+    these sizes the software renderer costs per frame, not per pixel, so twice the side costs about the same
+    (results/render.md, with the images)."""
+    image = render(2 * size).to(torch.float32).view(size, 2, size, 2, 3).mean((1, 3))
+    return image.round().to(torch.uint8).permute(2, 0, 1).contiguous()
+
+
 def scene_renderer(model, side, flags=RENDER_FLAGS, offsamples=RENDER_OFFSAMPLES):
     """A mujoco.Renderer of side x side images with the scene settings above (for MyoSuite's models, which
     dm_control's physics.render does not draw): the same images as physics.render(..., RENDER_FLAGS).
@@ -305,7 +317,7 @@ class Env:
     def _observe(self, timestep):
         """dm_env TimeStep -> observation tensor."""
         if self.obs_kind == "pixels":
-            return self.render(self.size).permute(2, 0, 1).contiguous()  # (H, W, 3) -> (3, H, W)
+            return supersampled(self.render, self.size)
         # Each entry is an array of shape () (e.g. head_height), (n,) or more; flatten and concatenate
         # in observation_spec() order. The cast to float32 copies, so nothing aliases dm_control memory.
         parts = [torch.as_tensor(timestep.observation[key], dtype=torch.float32).reshape(-1)
@@ -558,5 +570,5 @@ class MyoEnv:
     def _observe(self, observation):
         """MyoSuite's flat observation array -> tensor (state), or a rendered image (pixels)."""
         if self.obs_kind == "pixels":
-            return self.render(self.size).permute(2, 0, 1).contiguous()  # (3, H, W)
+            return supersampled(self.render, self.size)
         return torch.tensor(observation.tolist(), dtype=torch.float32).reshape(-1)  # (obs_dim,), a copy

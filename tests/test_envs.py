@@ -103,7 +103,12 @@ def test_pixel_obs():
     assert obs.dtype == torch.uint8 and obs.shape == (3, 64, 64)
     image = env.render()
     assert type(image) is torch.Tensor and image.dtype == torch.uint8 and image.shape == (64, 64, 3)
-    assert torch.equal(image.permute(2, 0, 1), obs)  # same camera, same state
+    # the observation: each pixel the rounded mean of a 2 x 2 block of the image at twice the side (same camera)
+    big = env.render(128).float()
+    for i in range(64):
+        for j in range(0, 64, 7):
+            block = big[2 * i:2 * i + 2, 2 * j:2 * j + 2].reshape(4, 3).mean(0)
+            assert torch.equal(obs[:, i, j], block.round().to(torch.uint8)), (i, j)
     assert env.render(32).shape == (32, 32, 3)
     assert env.render(700).shape == (700, 700, 3)  # larger than MuJoCo's 640x480 offscreen buffer
 
@@ -118,7 +123,7 @@ def test_images_are_rendered_without_shadows_reflections_and_skybox():
     default = torch.as_tensor(env.dmc.physics.render(64, 64, camera_id=0).copy()).permute(2, 0, 1)
     assert not torch.equal(obs, default)
     assert (obs.float() - default.float()).abs().mean() > 5            # the sky and the floor's mirror image
-    assert torch.equal(obs, env.render().permute(2, 0, 1)) and torch.equal(env.render(), env.render())
+    assert torch.equal(obs, envs.supersampled(env.render, 64)) and torch.equal(env.render(), env.render())
     again = envs.make_env("walker_walk", obs="pixels", size=64, seed=3).reset()
     assert torch.equal(obs, again)                                      # the same seed, the same image
 
@@ -130,13 +135,14 @@ def test_scene_renderer_draws_what_the_pixel_observations_show():
     env = envs.make_env("walker_walk", obs="pixels", size=64, seed=3)
     obs = env.reset()
     physics = env.dmc.physics
-    renderer = envs.scene_renderer(physics.model.ptr, 64)
-    for _ in range(2):                                                   # the flags survive update_scene
+    def draw(renderer):
         renderer.update_scene(physics.data.ptr, camera=env.camera)
-        assert torch.equal(torch.as_tensor(renderer.render()).permute(2, 0, 1), obs)
-    plain = mujoco.Renderer(physics.model.ptr, 64, 64)                  # MuJoCo's scene defaults
-    plain.update_scene(physics.data.ptr, camera=env.camera)
-    assert not torch.equal(torch.as_tensor(plain.render()).permute(2, 0, 1), obs)
+        return torch.as_tensor(renderer.render())
+    renderer = envs.scene_renderer(physics.model.ptr, 128)
+    for _ in range(2):                                                   # the flags survive update_scene
+        assert torch.equal(envs.supersampled(lambda side: draw(renderer), 64), obs)
+    plain = mujoco.Renderer(physics.model.ptr, 128, 128)                # MuJoCo's scene defaults
+    assert not torch.equal(envs.supersampled(lambda side: draw(plain), 64), obs)
     renderer.close(), plain.close()
 
 
@@ -144,8 +150,9 @@ def test_quadruped_renders_from_camera_2():
     env = envs.make_env("quadruped_walk", obs="pixels", size=64)
     obs = env.reset()
     assert env.camera == 2
-    render = lambda cam: env.dmc.physics.render(64, 64, camera_id=cam, render_flag_overrides=envs.RENDER_FLAGS).copy()
-    camera0, camera2 = (torch.as_tensor(render(cam)).permute(2, 0, 1) for cam in (0, 2))
+    render = lambda cam: lambda side: torch.as_tensor(
+        env.dmc.physics.render(side, side, camera_id=cam, render_flag_overrides=envs.RENDER_FLAGS).copy())
+    camera0, camera2 = (envs.supersampled(render(cam), 64) for cam in (0, 2))
     assert torch.equal(obs, camera2) and not torch.equal(obs, camera0)
     assert envs.make_env("cartpole_balance").camera == 0
 
