@@ -507,8 +507,8 @@ def train(cfg, resume=False):
 
     def write(extra=None):
         row = {"env_steps": counters["env_steps"], "updates": counters["updates"], "wall_s": time.time() - start,
-               "episodes": counters["episodes"], **{k: statistics.fmean(r[k] for r in recent if k in r)
-                                                    for k in {k for r in recent for k in r}}}
+               "episodes": counters["episodes"], "threads": torch.get_num_threads(),   # 1 beside another run
+               **{k: statistics.fmean(r[k] for r in recent if k in r) for k in {k for r in recent for k in r}}}
         if returns:
             row["episode_return"] = statistics.fmean(returns)
         row.update(extra or {})
