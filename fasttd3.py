@@ -150,9 +150,9 @@ def clipped_double_q_target(m1, m2, support):
 def td3_focus_actor_loss(q, scale, div, cst, div_scale=1.0, cst_scale=1.0):
     """The actor loss of FastTD3-FOCUS: FastTD3's policy loss plus Eq. 3-4.
 
-        L = mean_{n, b} [ - Q(s_b, pi_phi2(s_b, u_{n,b})) / S ]  +  div_scale * L_div  +  cst_scale * L_cst
+        L = mean_b [ - Q(s_b, pi_phi2(s_b, u_b)) / S ]  +  div_scale * L_div  +  cst_scale * L_cst
 
-    q [N_c, B]   min(Q1, Q2) at the actor's action for each of the N_c prompts of each state (FastTD3: N_c = 1)
+    q [1, B]     min(Q1, Q2) at the actor's action for one prompt of each state
     scale []     S = max(1, P95 - P5) of those values (focus.ReturnNorm)
     div, cst []  L_div, L_cst of the N_c prompts, per prompt pair and action dimension (per_pair_and_dim)
 
@@ -372,13 +372,16 @@ class FastTD3(nn.Module):
         n_c = cfg.n_c if self.focus else 1
         u, u_units, probs = self.prompts(obs, generator, n=n_c)                  # u [N_c, B, D]
         action = self.actor(obs, u)                                             # [N_c, B, D] (FastTD3: [B, D])
+        # NOTE (not in the paper): FastTD3's policy loss takes one action per state, a = pi_phi2(s, u) for one
+        # u ~ pi_phi1(s); we take the first of the N_c prompts for it. The other N_c - 1 actions enter L_div and
+        # L_cst only, as in focus.py, where the return follows the one kept candidate. Evaluating the critics at
+        # all N_c actions made the actor update 4x FastTD3's (results/fasttd3.md).
         for p in self.critic.parameters():
             p.requires_grad_(False)
-        l1, l2 = self.critic(obs, action)
+        l1, l2 = self.critic(obs, action[0] if self.focus else action)
         for p in self.critic.parameters():
             p.requires_grad_(True)
-        q = torch.minimum(self.critic.value(l1), self.critic.value(l2))         # clipped double Q for the actor
-        q = q if self.focus else q[None]
+        q = torch.minimum(self.critic.value(l1), self.critic.value(l2))[None]   # [1, B] clipped double Q
         self.retnorm.update(q)
         metrics = {}
         if self.focus:

@@ -170,6 +170,22 @@ def test_the_return_reaches_the_preference_policy_too():
     assert pref_grad(agent) > 0
 
 
+@pytest.mark.td3_focus_actor_loss
+def test_the_policy_loss_evaluates_the_critics_at_one_action_per_state_the_first_prompts(monkeypatch):
+    """FastTD3's -Q takes one action per state: pi_phi2(s, u) of the first of the N_c prompts, the actions of all
+    N_c prompts going to L_div (and L_cst)."""
+    agent, batch = small_agent()
+    seen = {}
+    critic_forward, div = agent.critic.forward, fasttd3.diversity_loss
+    monkeypatch.setattr(agent.critic, "forward", lambda obs, action: (seen.__setitem__("q", action.detach()),
+                                                                        critic_forward(obs, action))[1])
+    monkeypatch.setattr(fasttd3, "diversity_loss", lambda mean, std, u: (seen.__setitem__("div", mean.detach()),
+                                                                        div(mean, std, u))[1])
+    agent.update_actor(batch, torch.Generator().manual_seed(2))
+    assert seen["div"].shape == (agent.cfg.n_c, 8, 4) and seen["q"].shape == (8, 4)
+    assert torch.equal(seen["q"], seen["div"][0])
+
+
 def test_preference_off_has_no_prompt_path():
     """--preference off is vanilla FastTD3: no pi_phi1, an actor that reads the observation alone, no prompts
     when acting, and an actor step without L_div or L_cst."""
