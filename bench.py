@@ -718,6 +718,7 @@ def bench_targets(args):
 RUNG_TASKS = {"state": ("walker_stand", "cartpole_balance", "reacher_easy", "ball_in_cup_catch", "cheetah_run",
                         "finger_spin"),
               "pixels": ("cartpole_balance", "walker_stand", "ball_in_cup_catch")}
+FASTTD3_TASKS = ("walker_walk", "humanoid_stand")
 # Published returns as quoted in the issues: DreamerV3 from proprio and from 64 x 64 images (danijar/dreamerv3
 # scores/, the vision file's 10 seeds), DrQ-v2 from 84 x 84 images (facebookresearch/drqv2 curves/).
 PUBLISHED = {"state": {50_000: {"DreamerV3": {"walker_stand": 369, "cartpole_balance": 481, "reacher_easy": 548,
@@ -730,6 +731,12 @@ PUBLISHED = {"state": {50_000: {"DreamerV3": {"walker_stand": 369, "cartpole_bal
 # variants issue 52's targets (the published vision returns are the goal beyond them).
 PIXEL_TARGETS = {100_000: {"cartpole_balance": 800, "walker_stand": 600, "ball_in_cup_catch": 500}}
 MIN_EVAL_EPISODES = 10
+# fasttd3.py's runs (fasttd3_rung/, TASK-focus-sS for FastTD3-FOCUS, TASK-flat-sS for FastTD3 with --preference
+# off): issue 53's target for FastTD3 on walker_walk, and the published returns it quotes on humanoid_stand
+# (TD-MPC2's results/ CSVs; SAC as TD-MPC2 reports it).
+FASTTD3_TARGETS = {"walker_walk": 500}
+FASTTD3_PUBLISHED = {100_000: {"TD-MPC2": {"humanoid_stand": 6}},
+                     500_000: {"TD-MPC2": {"humanoid_stand": 422}, "SAC": {"humanoid_stand": 5}}}
 
 
 def rung_cells(folder, task, variant, steps):
@@ -749,13 +756,19 @@ def rung_cells(folder, task, variant, steps):
 
 
 def bench_rung(args):
-    """`bench.py targets --rung N [--obs pixels]`: the rung-N table of FOCUS and flat, with the random policy
-    and the published returns."""
+    """`bench.py targets --rung N [--obs pixels | --fasttd3]`: the rung-N table of FOCUS and flat (or of
+    FastTD3-FOCUS and FastTD3), with the random policy and the published returns."""
     from pathlib import Path
     random_file = Path(args.logs, "rung", "random.json")   # `bench.py random --tasks ... --episodes 10` > it
     random = json.loads(random_file.read_text().splitlines()[-1]) if random_file.exists() else {}
     published = PUBLISHED[args.obs].get(args.rung, {})
-    if args.obs == "pixels":
+    labels = ("FOCUS", "flat (DreamerV3, same code)")
+    if args.fasttd3:
+        folder, targets, bold_variants = Path(args.logs, "fasttd3_rung"), FASTTD3_TARGETS, ("flat",)
+        published, labels = FASTTD3_PUBLISHED.get(args.rung, {}), ("FastTD3-FOCUS", "FastTD3 (the same code)")
+        bold = ("FastTD3 at or above the target (" + ", ".join(f"{t} {x}" for t, x in targets.items()) +
+                "), FastTD3-FOCUS / FastTD3 at or above 0.95")
+    elif args.obs == "pixels":
         folder, targets, bold_variants = Path(args.logs, "rung_pixels"), PIXEL_TARGETS.get(args.rung, {}), ("focus", "flat")
         bold = ("FOCUS and flat at or above the targets (" +
                 ", ".join(f"{t} {x}" for t, x in targets.items()) + "), FOCUS / flat at or above 0.95")
@@ -763,13 +776,16 @@ def bench_rung(args):
         folder, targets, bold_variants = Path(args.logs, "rung"), published.get("DreamerV3", {}), ("flat",)
         bold = "flat at or above DreamerV3's published return, FOCUS / flat at or above 0.95"
     head = [f"{name} published" for name in published]
-    table = [f"`python bench.py targets --rung {args.rung}" + (" --obs pixels" if args.obs == "pixels" else "") +
+    command = " --fasttd3" if args.fasttd3 else " --obs pixels" if args.obs == "pixels" else ""
+    ratio = " / ".join(label.split(" (")[0] for label in labels)       # FOCUS / flat
+    table = [f"`python bench.py targets --rung {args.rung}{command}" +
              f"`: the evaluation return at {args.rung} env frames, each run's on {MIN_EVAL_EPISODES} episodes, mean "
-             "+- population std over seeds (the seeds in brackets); FOCUS / flat +- its standard error (delta "
+             f"+- population std over seeds (the seeds in brackets); {ratio} +- its standard error (delta "
              f"method). Bold: {bold}. Minutes: wall clock per run up to that evaluation, the mean of the runs that went "
              "two side by side at one thread each; a run alone on the machine (two threads) is given apart.", "",
-             "| task | FOCUS | flat (DreamerV3, same code) | FOCUS / flat | random policy | " + " | ".join(head) +
-             " | minutes per run (FOCUS / flat) |", "| --- " * (6 + len(head)) + "|"]
+             f"| task | {labels[0]} | {labels[1]} | {ratio} | random policy | " + " | ".join(head) +
+             f" | minutes per run ({ratio}) |",
+             "| --- " * (6 + len(head)) + "|"]
     out = {}
     for task in args.tasks:
         cells = {v: rung_cells(folder, task, v, args.rung) for v in ("focus", "flat")}
@@ -963,13 +979,17 @@ def main(argv=None):
     p.add_argument("--obs", default="state", choices=["state", "pixels"],
                    help="with --rung: the runs from proprio (rung/) or from pixels (rung_pixels/)")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="only these seeds (default: every seed logged)")
+    p.add_argument("--fasttd3", action="store_true", help="with --rung: fasttd3.py's runs (fasttd3_rung/): "
+                   "FastTD3-FOCUS and FastTD3 at N env frames")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--action_repeat", type=int, default=2)
     args = parser.parse_args(argv)
+    if args.command == "targets" and args.fasttd3 and not args.rung:
+        parser.error("--fasttd3 needs --rung N (the env frames of the evaluation to tabulate)")
     if args.command == "targets" and args.tasks is None:
-        args.tasks = list(RUNG_TASKS[args.obs] if args.rung else TARGET_TASKS)
+        args.tasks = list(FASTTD3_TASKS if args.fasttd3 else RUNG_TASKS[args.obs] if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets,
      "fasttd3": bench_fasttd3, "render": bench_render}[args.command](args)

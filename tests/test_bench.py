@@ -568,3 +568,31 @@ def test_targets_rung_table_from_pixels_reads_rung_pixels_and_bolds_both_variant
     # FOCUS's 600 reaches walker_stand's target of 600, flat's 550 does not
     assert row == (f"| walker_stand | **600.0 +- 50.0 (0, 1)** | 550.0 +- 50.0 (0, 1) | **{r:.2f} +- {se:.2f}** | "
                    "138.9 +- 10.0 | about 909 | about 324 | 50 / 40 |")
+
+
+def test_targets_rung_table_of_fasttd3_reads_fasttd3_rung_with_its_labels_target_and_references(tmp_path, capsys):
+    """bench.py targets --rung N --fasttd3: fasttd3.py's runs of fasttd3_rung/ (TASK-focus-sS: FastTD3-FOCUS,
+    TASK-flat-sS: FastTD3), FastTD3 bold at issue 53's walker_walk target, TD-MPC2 and SAC on humanoid_stand at
+    500K; without --rung it is a usage error."""
+    logs = tmp_path / "logs"
+    for seed, (focus, flat) in enumerate([(480.0, 520.0), (500.0, 540.0)]):
+        rung_log(logs, "walker_walk", "focus", seed, {500_000: (focus, 1800.0)}, folder="fasttd3_rung")
+        rung_log(logs, "walker_walk", "flat", seed, {500_000: (flat, 1200.0)}, folder="fasttd3_rung")
+    rung_log(logs, "humanoid_stand", "flat", 0, {500_000: (8.0, 4000.0)}, folder="fasttd3_rung")
+    rung_log(logs, "walker_walk", "flat", 5, {500_000: (10.0, 1200.0)})                   # train.py's rung: not read
+    bench.main(["targets", "--logs", str(logs), "--rung", "500000", "--fasttd3"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    assert summary["walker_walk/flat"] == {"mean": 530.0, "seeds": [0, 1], "minutes": 20.0}
+    assert summary["walker_walk/focus"]["mean"] == 490.0 and summary["humanoid_stand/flat"]["mean"] == 8.0
+    header = next(line for line in lines if line.startswith("| task |"))
+    assert header.startswith("| task | FastTD3-FOCUS | FastTD3 (the same code) | FastTD3-FOCUS / FastTD3 |")
+    assert "| TD-MPC2 published | SAC published |" in header
+    r, se = bench.ratio_with_error([480.0, 500.0], [520.0, 540.0])
+    row = next(line for line in lines if line.startswith("| walker_walk |"))
+    assert row == (f"| walker_walk | 490.0 +- 10.0 (0, 1) | **530.0 +- 10.0 (0, 1)** | {r:.2f} +- {se:.2f} | "
+                   "not measured | not quoted | not quoted | 30 / 20 |")
+    row = next(line for line in lines if line.startswith("| humanoid_stand |"))
+    assert "| not run | 8.0 (0) |" in row and "| about 422 | about 5 |" in row
+    with pytest.raises(SystemExit):
+        bench.main(["targets", "--logs", str(logs), "--fasttd3"])
