@@ -20,8 +20,9 @@ with no world model and no planning, so the comparison with FastTD3 isolates Eq.
 The prompt reaches pi_phi1 straight through (focus.straight_through_bernoulli), by the actor's input and by
 Eq. 3-4's indicators, as in focus.py.
 
-Left out of FastTD3 (younggyoseo/FastTD3), none of which its HumanoidBench defaults need: bf16 autocast and
-torch.compile (speed on a GPU), the cosine learning-rate schedule and reward normalisation. The `fasttd3` preset is its published HumanoidBench setting; `steps` counts env frames
+Left out of FastTD3 (younggyoseo/FastTD3), none of which its HumanoidBench defaults need: n-step returns
+(num_steps 1 there; 3 in its DMC example, whose settings did worse here: results/fasttd3.md), bf16 autocast
+and torch.compile (speed on a GPU), the cosine learning-rate schedule and reward normalisation. The `fasttd3` preset is its published HumanoidBench setting; `steps` counts env frames
 over all environments, where FastTD3's total_timesteps counts vector steps.
 
 Sections: 1. config and presets; 2. the equations (C51 projection, clipped double-Q target, actor loss);
@@ -66,7 +67,6 @@ class TD3Config:
     num_updates: int = field(default=2, metadata={"help": "critic updates per vector step"})
     policy_frequency: int = field(default=2, metadata={"help": "an actor update every this many critic updates"})
     gamma: float = field(default=0.99, metadata={"help": "discount factor"})
-    num_steps: int = field(default=1, metadata={"help": "n of the n-step return the critics learn (FastTD3: 1; its DMC example: 3)"})
     tau: float = field(default=0.1, metadata={"help": "target critic EMA rate"})
     critic_lr: float = field(default=3e-4, metadata={"help": "AdamW learning rate of the critics"})
     actor_lr: float = field(default=3e-4, metadata={"help": "AdamW learning rate of pi_phi2 and pi_phi1"})
@@ -111,8 +111,8 @@ RUN_SHAPE = {"task", "preference", "num_envs", "buffer_size", "critic_hidden", "
 def c51_projection(probs, reward, discount, support):
     """The distributional Bellman target of C51, projected back onto the fixed support.
 
-    Atom z_j of the next state's distribution moves to T z_j = r + discount * z_j (discount = gamma^h for an
-    h-step reward r, 0 at a true terminal), clipped to [z_0, z_{K-1}], and its probability p_j is split between
+    Atom z_j of the next state's distribution moves to T z_j = r + discount * z_j (discount = gamma times
+    0 at a true terminal, 1 otherwise), clipped to [z_0, z_{K-1}], and its probability p_j is split between
     the two atoms around it in proportion to closeness:
 
         b_j = (T z_j - z_0) / dz,   l = floor(b_j),   m_l += p_j (1 - (b_j - l)),   m_{l+1} += p_j (b_j - l)
@@ -221,14 +221,13 @@ class TwinCritic(nn.Module):
 # =============================================================================================
 
 class TransitionReplay:
-    """The last `capacity` transitions of each of N environments, as flat tensors (FIFO per env, in the order
-    they happened: slot t + 1 of an env holds the step after slot t's, or the first of a new episode)."""
+    """The last `capacity` transitions of each of N environments, as flat tensors (FIFO per env)."""
 
     def __init__(self, n_envs, capacity, obs_dim, action_dim):
         self.n, self.capacity, self.pos, self.full = n_envs, capacity, 0, False
         self.data = {"obs": torch.zeros(n_envs, capacity, obs_dim), "action": torch.zeros(n_envs, capacity, action_dim),
                      "reward": torch.zeros(n_envs, capacity), "discount": torch.zeros(n_envs, capacity),
-                     "done": torch.zeros(n_envs, capacity), "next_obs": torch.zeros(n_envs, capacity, obs_dim)}
+                     "next_obs": torch.zeros(n_envs, capacity, obs_dim)}
 
     def __len__(self):
         return self.n * (self.capacity if self.full else self.pos)
@@ -240,33 +239,13 @@ class TransitionReplay:
         self.pos = (self.pos + 1) % self.capacity
         self.full = self.full or self.pos == 0
 
-    def sample(self, batch, generator, n_step=1, gamma=0.99):
-        """batch n-step transitions, each from a uniform env and step (FastTD3 takes batch / N from every env: the
-        same in expectation)."""
+    def sample(self, batch, generator):
+        """batch transitions, each from a uniform env and step (FastTD3 takes batch / N from every env: the same
+        in expectation)."""
         filled = self.capacity if self.full else self.pos
         env = torch.randint(self.n, (batch,), generator=generator)
         t = torch.randint(filled, (batch,), generator=generator)
-        return self.n_step(env, t, n_step, gamma)
-
-    def n_step(self, env, t, n, gamma):
-        """The n-step transitions that start at slots (env, t) [B]: obs and action of step t, then
-
-            reward    = sum_{k=0}^{h-1} gamma^k r_{t+k}
-            discount  = gamma^h * discount_{t+h-1}          (0 if step t+h-1 ended the episode at a terminal)
-            next_obs  = next_obs_{t+h-1}
-
-        where h <= n stops at the step that ended an episode (a terminal or a time limit: `done`) and at the
-        newest step collected. With n = 1 this is the stored transition, with discount gamma * discount_t."""
-        k = torch.arange(n)
-        idx = (t[:, None] + k) % self.capacity                                     # [B, n] slots t .. t+n-1
-        age = (self.pos - 1 - t) % self.capacity                                   # slots after t collected so far
-        done = self.data["done"][env[:, None], idx]
-        use = ((done.cumsum(1) - done) == 0) & (k <= age[:, None])                 # no episode end before step k
-        h = use.sum(1)                                                             # [B], 1 .. n
-        last = idx[torch.arange(len(t)), h - 1]
-        reward = (self.data["reward"][env[:, None], idx] * gamma ** k * use).sum(1)
-        return {"obs": self.data["obs"][env, t], "action": self.data["action"][env, t], "reward": reward,
-                "discount": gamma ** h * self.data["discount"][env, last], "next_obs": self.data["next_obs"][env, last]}
+        return {k: v[env, t] for k, v in self.data.items()}
 
     def state_dict(self):
         return {"data": self.data, "pos": self.pos, "full": self.full}
@@ -351,7 +330,7 @@ class FastTD3(nn.Module):
                                                     device=obs.device)).clamp(-cfg.noise_clip, cfg.noise_clip)
             next_action = (self.actor(next_obs, u) + noise).clamp(-1, 1)       # target policy smoothing
             l1, l2 = self.target(next_obs, next_action)
-            support, discount = self.target.support, batch["discount"]          # gamma^h (n-step), 0 at a terminal
+            support, discount = self.target.support, cfg.gamma * batch["discount"]
             m1 = c51_projection(l1.softmax(-1), batch["reward"], discount, support)
             m2 = c51_projection(l2.softmax(-1), batch["reward"], discount, support)
             target = clipped_double_q_target(m1, m2, support)                  # [B, K]
@@ -536,8 +515,7 @@ def train(cfg, resume=False):
             # the transition's next observation is the last one of an episode that just ended, not the reset's
             true_next = torch.stack([info.get("final_obs", o) for info, o in zip(infos, next_obs)])
             discount = torch.tensor([info["discount"] for info in infos])  # 0 at a true terminal, 1 at a time limit
-            replay.add(obs=obs, action=action, reward=reward.float(), discount=discount, done=done.float(),
-                       next_obs=true_next)
+            replay.add(obs=obs, action=action, reward=reward.float(), discount=discount, next_obs=true_next)
             ep_ret += reward
             for i in torch.nonzero(done).flatten().tolist():
                 returns.append(ep_ret[i].item())
@@ -550,8 +528,7 @@ def train(cfg, resume=False):
 
             if counters["vector_steps"] > cfg.learning_starts:
                 for i in range(cfg.num_updates):
-                    batch = replay.sample(cfg.batch_size, generators["cpu"], cfg.num_steps, cfg.gamma)
-                    batch = {k: v.to(device) for k, v in batch.items()}
+                    batch = {k: v.to(device) for k, v in replay.sample(cfg.batch_size, generators["cpu"]).items()}
                     m = agent.update_critic(batch, generators["model"])
                     counters["updates"] += 1
                     if counters["updates"] % cfg.policy_frequency == 0:
@@ -631,7 +608,7 @@ def parse_args(argv=None):
     for name, options in CHOICES.items():
         if getattr(cfg, name) not in options:
             errors.append(f"--{name} must be one of {'|'.join(options)} (got {getattr(cfg, name)!r})")
-    for name in ("steps", "action_repeat", "num_envs", "batch_size", "buffer_size", "num_updates", "num_steps", "policy_frequency",
+    for name in ("steps", "action_repeat", "num_envs", "batch_size", "buffer_size", "num_updates", "policy_frequency",
                  "num_atoms", "critic_hidden", "actor_hidden", "pref_hidden", "n_c", "eval_every", "log_every"):
         if getattr(cfg, name) < 1:
             errors.append(f"--{name} must be >= 1 (got {getattr(cfg, name)})")

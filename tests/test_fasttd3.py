@@ -72,43 +72,6 @@ def test_clipped_double_q_target_takes_the_twin_with_the_lower_mean_row_by_row()
     assert torch.equal(got[0], m1[0]) and torch.equal(got[1], m2[1])
 
 
-def n_step_literal(replay, env, t, n, gamma):
-    """The n-step transition from slot t of one env, walking forward one slot at a time (python floats)."""
-    d, cap = replay.data, replay.capacity
-    newest = (replay.pos - 1) % cap
-    reward, slot = 0.0, t
-    for k in range(n):
-        slot = (t + k) % cap
-        reward += gamma ** k * d["reward"][env, slot].item()
-        if d["done"][env, slot] or slot == newest or k == n - 1:
-            return reward, gamma ** (k + 1) * d["discount"][env, slot].item(), d["next_obs"][env, slot]
-
-
-@pytest.mark.parametrize("n", [1, 3])
-def test_n_step_transitions_match_the_literal_walk_through_the_ring(n):
-    """Every slot of a replay that has wrapped round (its newest step sits just before its oldest), with
-    episode ends at a terminal and at a time limit: the n-step reward, discount and next obs."""
-    replay, g = fasttd3.TransitionReplay(2, 5, 1, 1), torch.Generator().manual_seed(0)
-    dones = [[0, 0, 0, 0, 1, 0, 1], [0, 0, 0, 1, 0, 0, 0]]          # 7 steps into 5 slots: slot 1 is the newest
-    terminal = [[0, 0, 0, 0, 0, 0, 1], [0, 0, 0, 0, 0, 0, 0]]       # env 0's last end is a terminal, the rest time limits
-    for i in range(7):
-        done = torch.tensor([float(dones[e][i]) for e in range(2)])
-        replay.add(obs=torch.full((2, 1), float(i)), action=torch.zeros(2, 1), reward=torch.rand(2, generator=g),
-                   discount=1 - torch.tensor([float(terminal[e][i]) for e in range(2)]), done=done,
-                   next_obs=torch.rand(2, 1, generator=g))
-    env, t = torch.arange(2).repeat_interleave(5), torch.arange(5).repeat(2)
-    got = replay.n_step(env, t, n, 0.9)
-    for b in range(10):
-        reward, discount, next_obs = n_step_literal(replay, env[b].item(), t[b].item(), n, 0.9)
-        assert got["reward"][b].item() == pytest.approx(reward, rel=1e-6)
-        assert got["discount"][b].item() == pytest.approx(discount, rel=1e-6)
-        assert torch.equal(got["next_obs"][b], next_obs)
-        assert torch.equal(got["obs"][b], replay.data["obs"][env[b], t[b]])
-    if n == 1:   # one step: the stored transition, discounted once
-        assert torch.equal(got["reward"], replay.data["reward"][env, t])
-        assert torch.equal(got["discount"], 0.9 * replay.data["discount"][env, t])
-
-
 @pytest.mark.td3_focus_actor_loss
 def test_td3_focus_actor_loss_literal():
     """mean over prompts and states of -Q / S, plus the weighted L_div and L_cst."""
