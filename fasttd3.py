@@ -22,8 +22,9 @@ Eq. 3-4's indicators, as in focus.py.
 
 Left out of FastTD3 (younggyoseo/FastTD3), none of which its HumanoidBench defaults need: n-step returns
 (num_steps 1 there; 3 in its DMC example, whose settings did worse here: results/fasttd3.md), bf16 autocast
-and torch.compile (speed on a GPU), the cosine learning-rate schedule and reward normalisation. The `fasttd3` preset is its published HumanoidBench setting; `steps` counts env frames
-over all environments, where FastTD3's total_timesteps counts vector steps.
+and torch.compile (speed on a GPU), the cosine learning-rate schedule and reward normalisation. The `fasttd3`
+preset is its published HumanoidBench setting; `steps` counts env frames over all environments, where FastTD3's
+total_timesteps counts vector steps.
 
 Sections: 1. config and presets; 2. the equations (C51 projection, clipped double-Q target, actor loss);
 3. networks; 4. replay and observation normalisation; 5. the learner; 6. the training loop, evaluation,
