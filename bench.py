@@ -986,8 +986,8 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--action_repeat", type=int, default=2)
     args = parser.parse_args(argv)
-    if args.command == "targets" and args.fasttd3 and not args.rung:
-        parser.error("--fasttd3 needs --rung N (the env frames of the evaluation to tabulate)")
+    if args.command == "targets" and args.fasttd3 and (not args.rung or args.obs != "state"):
+        parser.error("--fasttd3 needs --rung N (the env frames of the evaluation to tabulate) and no --obs pixels")
     if args.command == "targets" and args.tasks is None:
         args.tasks = list(FASTTD3_TASKS if args.fasttd3 else RUNG_TASKS[args.obs] if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,

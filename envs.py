@@ -69,10 +69,11 @@ MYO_INSTALL = "pip install -r requirements-myosuite.txt"
 _CAMERA = {"quadruped": 2}
 
 # NOTE (not in the paper): images (pixel observations and videos) are rendered without shadows, reflections,
-# skybox and multisampling: the body and the floor look as in dm_control's default images, the sky is black, the
-# floor mirrors nothing and edges are not smoothed. With software (EGL) rendering on a CPU that is 7-8x faster
-# (64x64 on one core: walker 26.6 -> 3.7 ms a frame, humanoid 59.2 -> 7.1 ms), which is what makes training from
-# pixels on two cores possible (`python bench.py render`, results/render.md).
+# skybox and multisampling: the body and the floor look as in dm_control's default images, the sky is black and the
+# floor mirrors nothing. With software (EGL) rendering on a CPU that is 7-8x faster (64x64 on one core: walker
+# 26.6 -> 3.7 ms a frame, humanoid 59.2 -> 7.1 ms), which is what makes training from pixels on two cores possible
+# (`python bench.py render`, results/render.md). Pixel observations are then smoothed by supersampling
+# (`supersampled` below); videos are not.
 RENDER_FLAGS = {"shadow": False, "reflection": False, "skybox": False}
 RENDER_OFFSAMPLES = 0   # multisamples of the offscreen buffer (the models ask for 4)
 
@@ -81,10 +82,11 @@ def supersampled(render, size):
     """A pixel observation: uint8 [3, size, size], the mean of each 2 x 2 block of render(2 * size) [2S, 2S, 3].
 
     NOTE (not in the paper): without multisampling, parts thinner than a pixel (ball_in_cup's cup walls and
-    string, cartpole's rail) fall between the pixel centres and vanish at 32 x 32, the size the pixel preset
-    trains at: the cup of ball_in_cup_catch breaks into a few dots. Four samples per pixel keep them, and at
-    these sizes the software renderer costs per frame, not per pixel, so twice the side costs about the same
-    (results/render.md, with the images)."""
+    string, cartpole's rail) fall between the pixel centres and vanish at 32 x 32 (--size 32, the size the pixel
+    runs of results/pixels.md train at): the cup of ball_in_cup_catch breaks into a few dots. Four samples per
+    pixel keep them, and at these sizes the software renderer costs per frame, not per pixel, so twice the side
+    costs about the same (results/render.md, with the images). Up to --size 128 the 2x image fits MuJoCo's
+    offscreen buffer (640 x 480), so it is a true render, not an upscale."""
     image = render(2 * size).to(torch.float32).view(size, 2, size, 2, 3).mean((1, 3))
     return image.round().to(torch.uint8).permute(2, 0, 1).contiguous()
 

@@ -14,7 +14,8 @@ FastTD3-FOCUS (Appendix C.5) keeps all of that and changes the policy only:
     Eq. 2   u ~ pi_phi1(s)            a 3-layer MLP, one Bernoulli logit per control unit (focus.PreferencePolicy)
             a = pi_phi2(s, u)         FastTD3's actor, with the prompt u as an extra input
     Eq. 3-4 L_div, L_cst              focus.diversity_loss / consistency_loss over N_c prompts of each state
-    actor loss = - min(Q1, Q2)(s, pi_phi2(s, u)) / S  +  L_div  +  L_cst        (td3_focus_actor_loss)
+    actor loss = - min(Q1, Q2)(s, pi_phi2(s, u)) / S  +  L_div  +  L_cst        (td3_focus_actor_loss;
+                 u: the first of the N_c prompts, as FastTD3's loss takes one action per state)
 
 with no world model and no planning, so the comparison with FastTD3 isolates Eq. 2-4 (Fig. 4, Fig. 16).
 The prompt reaches pi_phi1 straight through (focus.straight_through_bernoulli), by the actor's input and by
@@ -346,7 +347,7 @@ class FastTD3(nn.Module):
         return {"critic_loss": loss.item(), "q_target": (target * support).sum(-1).mean().item()}
 
     def update_actor(self, batch, generator=None):
-        """FastTD3's policy step; for FastTD3-FOCUS over N_c prompts per state, with Eq. 3-4 added."""
+        """FastTD3's policy step; for FastTD3-FOCUS with Eq. 3-4 over N_c prompts per state added."""
         cfg = self.cfg
         obs = self.norm(batch["obs"])
         n_c = cfg.n_c if self.focus else 1

@@ -120,7 +120,7 @@ def test_images_are_rendered_without_shadows_reflections_and_skybox():
     env = envs.make_env("walker_walk", obs="pixels", size=64, seed=3)
     assert env.dmc.physics.model.vis.quality.offsamples == envs.RENDER_OFFSAMPLES == 0
     obs = env.reset()
-    default = torch.as_tensor(env.dmc.physics.render(64, 64, camera_id=0).copy()).permute(2, 0, 1)
+    default = envs.supersampled(lambda side: torch.as_tensor(env.dmc.physics.render(side, side, camera_id=0).copy()), 64)
     assert not torch.equal(obs, default)
     assert (obs.float() - default.float()).abs().mean() > 5            # the sky and the floor's mirror image
     assert torch.equal(obs, envs.supersampled(env.render, 64)) and torch.equal(env.render(), env.render())
