@@ -14,7 +14,7 @@ FastTD3-FOCUS (Appendix C.5) keeps all of that and changes the policy only:
     Eq. 2   u ~ pi_phi1(s)            a 3-layer MLP, one Bernoulli logit per control unit (focus.PreferencePolicy)
             a = pi_phi2(s, u)         FastTD3's actor, with the prompt u as an extra input
     Eq. 3-4 L_div, L_cst              focus.diversity_loss / consistency_loss over N_c prompts of each state
-    actor loss = - min(Q1, Q2)(s, pi_phi2(s, u)) / S  +  L_div  +  L_cst        (td3_focus_actor_loss;
+    actor loss = - min(Q1, Q2)(s, pi_phi2(s, u))  +  L_div  +  L_cst            (td3_focus_actor_loss;
                  u: the first of the N_c prompts, as FastTD3's loss takes one action per state)
 
 with no world model and no planning, so the comparison with FastTD3 isolates Eq. 2-4 (Fig. 4, Fig. 16).
@@ -46,7 +46,7 @@ from types import SimpleNamespace
 import torch
 import torch.nn as nn
 
-from focus import PreferencePolicy, ReturnNorm, consistency_loss, diversity_loss, per_pair_and_dim
+from focus import PreferencePolicy, consistency_loss, diversity_loss, per_pair_and_dim
 
 
 # =============================================================================================
@@ -149,21 +149,20 @@ def clipped_double_q_target(m1, m2, support):
     # END ASSIGNMENT c51_projection
 
 
-def td3_focus_actor_loss(q, scale, div, cst, div_scale=1.0, cst_scale=1.0):
-    """The actor loss of FastTD3-FOCUS: FastTD3's policy loss plus Eq. 3-4.
+def td3_focus_actor_loss(q, div, cst, div_scale=1.0, cst_scale=1.0):
+    """The actor loss of FastTD3-FOCUS: FastTD3's policy loss plus Eq. 3-4 (Appendix C.5).
 
-        L = mean_b [ - Q(s_b, pi_phi2(s_b, u_b)) / S ]  +  div_scale * L_div  +  cst_scale * L_cst
+        L = mean_b [ - Q(s_b, pi_phi2(s_b, u_b)) ]  +  div_scale * L_div  +  cst_scale * L_cst
 
     q [1, B]     min(Q1, Q2) at the actor's action for one prompt of each state
-    scale []     S = max(1, P95 - P5) of those values (focus.ReturnNorm)
     div, cst []  L_div, L_cst of the N_c prompts, per prompt pair and action dimension (per_pair_and_dim)
 
-    NOTE (not in the paper): FastTD3's loss is -Q as it is. For FastTD3-FOCUS we divide it by S, as FOCUS's
-    actor divides the return (focus.actor_loss), so that L_div and L_cst weigh the same against it whatever the
-    task's reward scale. Vanilla FastTD3 passes S = 1: its loss is FastTD3's own.
+    Vanilla FastTD3 passes div = cst = 0: its loss is FastTD3's own. (Dividing -Q by the return scale S, as
+    FOCUS's actor divides the return, made L_div ten times stronger against it on walker_walk, and the actor's
+    tanh saturated within 170K frames: results/fasttd3.md.)
     """
     # BEGIN ASSIGNMENT td3_focus_actor_loss
-    return (-q / scale).mean() + div_scale * div + cst_scale * cst
+    return -q.mean() + div_scale * div + cst_scale * cst
     # END ASSIGNMENT td3_focus_actor_loss
 
 
@@ -301,7 +300,6 @@ class FastTD3(nn.Module):
             pref_cfg = SimpleNamespace(hidden=cfg.pref_hidden, mlp_layers=2, prompt_sampler="bernoulli", topk_frac=0.1)
             self.preference = PreferencePolicy(obs_dim, control_units, action_dim, pref_cfg)
             actor_params += list(self.preference.parameters())
-        self.retnorm = ReturnNorm()
         self.actor_opt = torch.optim.AdamW(actor_params, lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay)
 
@@ -363,7 +361,6 @@ class FastTD3(nn.Module):
         for p in self.critic.parameters():
             p.requires_grad_(True)
         q = torch.minimum(self.critic.value(l1), self.critic.value(l2))[None]   # [1, B] clipped double Q
-        self.retnorm.update(q)
         metrics = {}
         if self.focus:
             # NOTE (not in the paper): Eq. 3-4 compare Normals, and FastTD3's actor is deterministic. We read
@@ -376,12 +373,11 @@ class FastTD3(nn.Module):
             metrics.update(L_div=div.item(), L_cst=cst.item(), prompt_density=u_units.mean().item())
         else:
             div = cst = torch.zeros((), device=obs.device)
-        scale = self.retnorm.scale() if self.focus else torch.ones((), device=obs.device)
-        loss = td3_focus_actor_loss(q, scale, div, cst, cfg.div_scale, cfg.cst_scale)
+        loss = td3_focus_actor_loss(q, div, cst, cfg.div_scale, cfg.cst_scale)
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_opt.step()
-        return {**metrics, "actor_loss": loss.item(), "q_actor": q.mean().item(), "return_scale": scale.item()}
+        return {**metrics, "actor_loss": loss.item(), "q_actor": q.mean().item()}
 
 
 # =============================================================================================

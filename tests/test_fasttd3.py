@@ -74,10 +74,10 @@ def test_clipped_double_q_target_takes_the_twin_with_the_lower_mean_row_by_row()
 
 @pytest.mark.td3_focus_actor_loss
 def test_td3_focus_actor_loss_literal():
-    """mean over states of -Q / S (one prompt each: q [1, B]), plus the weighted L_div and L_cst."""
+    """mean over states of -Q (one prompt each: q [1, B]), plus the weighted L_div and L_cst."""
     q = torch.tensor([[1.0, 2.0, 3.0, 6.0]])
-    got = td3_focus_actor_loss(q, torch.tensor(2.0), torch.tensor(-0.5), torch.tensor(0.25), 2.0, 4.0)
-    want = sum(-x / 2.0 for x in q.flatten().tolist()) / 4 + 2.0 * -0.5 + 4.0 * 0.25
+    got = td3_focus_actor_loss(q, torch.tensor(-0.5), torch.tensor(0.25), 2.0, 4.0)
+    want = sum(-x for x in q.flatten().tolist()) / 4 + 2.0 * -0.5 + 4.0 * 0.25
     assert got.item() == pytest.approx(want)
 
 
@@ -127,7 +127,7 @@ def test_l_div_and_l_cst_reach_the_preference_policy_through_the_straight_throug
 
 @pytest.mark.td3_focus_actor_loss
 def test_the_return_reaches_the_preference_policy_too():
-    """With L_div and L_cst off, -Q / S alone moves pi_phi1 (through the prompt in pi_phi2's input)."""
+    """With L_div and L_cst off, -Q alone moves pi_phi1 (through the prompt in pi_phi2's input)."""
     agent, batch = small_agent(div_scale=0.0, cst_scale=0.0)
     agent.update_actor(batch, torch.Generator().manual_seed(2))
     assert pref_grad(agent) > 0
