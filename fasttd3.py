@@ -154,7 +154,7 @@ def td3_focus_actor_loss(q, div, cst, div_scale=1.0, cst_scale=1.0):
 
         L = mean_b [ - Q(s_b, pi_phi2(s_b, u_b)) ]  +  div_scale * L_div  +  cst_scale * L_cst
 
-    q [1, B]     min(Q1, Q2) at the actor's action for one prompt of each state
+    q [B]        min(Q1, Q2) at the actor's action for one prompt of each state
     div, cst []  L_div, L_cst of the N_c prompts, per prompt pair and action dimension (per_pair_and_dim)
 
     Vanilla FastTD3 passes div = cst = 0: its loss is FastTD3's own. (Dividing -Q by the return scale S, as
@@ -360,7 +360,7 @@ class FastTD3(nn.Module):
         l1, l2 = self.critic(obs, action[0] if self.focus else action)
         for p in self.critic.parameters():
             p.requires_grad_(True)
-        q = torch.minimum(self.critic.value(l1), self.critic.value(l2))[None]   # [1, B] clipped double Q
+        q = torch.minimum(self.critic.value(l1), self.critic.value(l2))   # [B] clipped double Q
         metrics = {}
         if self.focus:
             # NOTE (not in the paper): Eq. 3-4 compare Normals, and FastTD3's actor is deterministic. We read

@@ -74,8 +74,8 @@ def test_clipped_double_q_target_takes_the_twin_with_the_lower_mean_row_by_row()
 
 @pytest.mark.td3_focus_actor_loss
 def test_td3_focus_actor_loss_literal():
-    """mean over states of -Q (one prompt each: q [1, B]), plus the weighted L_div and L_cst."""
-    q = torch.tensor([[1.0, 2.0, 3.0, 6.0]])
+    """mean over states of -Q (one prompt each: q [B]), plus the weighted L_div and L_cst."""
+    q = torch.tensor([1.0, 2.0, 3.0, 6.0])
     got = td3_focus_actor_loss(q, torch.tensor(-0.5), torch.tensor(0.25), 2.0, 4.0)
     want = sum(-x for x in q.flatten().tolist()) / 4 + 2.0 * -0.5 + 4.0 * 0.25
     assert got.item() == pytest.approx(want)
