@@ -86,6 +86,7 @@ class TD3Config:
     n_c: int = field(default=4, metadata={"help": "N_c: prompts per state in L_div, L_cst (1 with --preference off)"})
     div_scale: float = field(default=1.0, metadata={"help": "weight of L_div (Eq. 3)"})
     cst_scale: float = field(default=1.0, metadata={"help": "weight of L_cst (Eq. 4)"})
+    div_sg: str = field(default="on", metadata={"help": "on: Eq. 3's stop-gradient on the second prompt | off: none"})
     eval_every: int = field(default=50_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=10, metadata={"help": "evaluation episodes, side by side (0 = none)"})
     log_every: int = field(default=10_000, metadata={"help": "a metrics.jsonl line every this many env frames"})
@@ -100,7 +101,7 @@ PRESETS = {
     "fasttd3": dict(num_envs=128, batch_size=32_768, buffer_size=1024 * 50, action_repeat=1,
                     critic_hidden=1024, actor_hidden=512, pref_hidden=512, eval_every=100_000),
 }
-CHOICES = {"preference": ("on", "off")}
+CHOICES = {"preference": ("on", "off"), "div_sg": ("on", "off")}
 # what a run's networks, replay and environments are built with: a --resume cannot change them
 RUN_SHAPE = {"task", "preference", "num_envs", "buffer_size", "critic_hidden", "actor_hidden", "pref_hidden",
              "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed"}
@@ -368,7 +369,8 @@ class FastTD3(nn.Module):
             # noise an env draws): each KL is then (mean_n - mean_k)^2 / (2 std_max^2), on the means only, as
             # focus.py's L_div with --div_std detach.
             std = torch.full_like(action, cfg.std_max)
-            div = per_pair_and_dim(diversity_loss(action, std, u), n_c, self.action_dim)     # Eq. 3
+            div = per_pair_and_dim(diversity_loss(action, std, u, detach_target=cfg.div_sg == "on"),
+                                   n_c, self.action_dim)                                   # Eq. 3
             cst = per_pair_and_dim(consistency_loss(action, std, u), n_c, self.action_dim)   # Eq. 4
             metrics.update(L_div=div.item(), L_cst=cst.item(), prompt_density=u_units.mean().item())
         else:

@@ -142,8 +142,8 @@ def test_the_policy_loss_evaluates_the_critics_at_one_action_per_state_the_first
     critic_forward, div = agent.critic.forward, fasttd3.diversity_loss
     monkeypatch.setattr(agent.critic, "forward", lambda obs, action: (seen.__setitem__("q", action.detach()),
                                                                         critic_forward(obs, action))[1])
-    monkeypatch.setattr(fasttd3, "diversity_loss", lambda mean, std, u: (seen.__setitem__("div", mean.detach()),
-                                                                        div(mean, std, u))[1])
+    monkeypatch.setattr(fasttd3, "diversity_loss", lambda mean, std, u, **kw: (seen.__setitem__("div", mean.detach()),
+                                                                              div(mean, std, u, **kw))[1])
     agent.update_actor(batch, torch.Generator().manual_seed(2))
     assert seen["div"].shape == (agent.cfg.n_c, 8, 4) and seen["q"].shape == (8, 4)
     assert torch.equal(seen["q"], seen["div"][0])

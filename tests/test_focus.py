@@ -288,6 +288,24 @@ def test_diversity_loss_matches_literal_triple_sum(seed):
 
 
 @pytest.mark.diversity_loss
+def test_diversity_loss_with_sg_moves_what_the_prompts_share_and_without_it_does_not():
+    """The actions of the N_c prompts share most of the actor: mean_n = base + offset_n. With Eq. 3's sg on the
+    second distribution, L_div's gradient on the shared base is not zero (it moves every prompt's action the same
+    way, a drift towards the edge of the box in fasttd3.py); without the sg it is zero, because each KL depends on
+    mean_n - mean_k only, and L_div's value is the same either way."""
+    mean, std, u = random_inputs(6)
+    grads, values = {}, {}
+    for detach in (True, False):
+        base = torch.zeros(1, *mean.shape[1:], requires_grad=True)
+        loss = diversity_loss(base + mean, std, u, detach_target=detach)
+        grads[detach], = torch.autograd.grad(loss, base)
+        values[detach] = loss.item()
+    assert grads[True].abs().max() > 1e-2
+    assert torch.allclose(grads[False], torch.zeros_like(grads[False]), atol=1e-6)
+    assert values[True] == pytest.approx(values[False])
+
+
+@pytest.mark.diversity_loss
 def test_diversity_loss_all_selected_or_none_selected_is_zero():
     """L_div = 0 when every candidate selects every dimension (u = 1) or none (u = 0): no
     (selected, unselected) pair."""
