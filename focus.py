@@ -58,7 +58,7 @@ def diversity_loss(mean, std, u, detach_target=True):  # Eq. 3
     detach_target=False keeps the gradient on the second distribution too (no sg; fasttd3.py's --div_sg off).
     """
     # BEGIN ASSIGNMENT diversity_loss
-    # pairwise KL, first argument candidate n, second (detached) candidate k
+    # pairwise KL, first argument candidate n, second candidate k (detached: the sg, unless detach_target=False)
     mean_k, std_k = (mean[None].detach(), std[None].detach()) if detach_target else (mean[None], std[None])
     kl = normal_kl(mean[:, None], std[:, None], mean_k, std_k)                            # [N_c, N_c, B, D]
     selected_vs_not = u[:, None] * (1 - u[None])                                          # [N_c, N_c, B, D]
