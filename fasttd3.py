@@ -84,9 +84,13 @@ class TD3Config:
     actor_hidden: int = field(default=128, metadata={"help": "actor widths: this, half, a quarter (FastTD3: 512)"})
     pref_hidden: int = field(default=128, metadata={"help": "width of pi_phi1's two hidden layers"})
     n_c: int = field(default=4, metadata={"help": "N_c: prompts per state in L_div, L_cst (1 with --preference off)"})
-    div_scale: float = field(default=1.0, metadata={"help": "weight of L_div (Eq. 3)"})
-    cst_scale: float = field(default=1.0, metadata={"help": "weight of L_cst (Eq. 4)"})
-    div_sg: str = field(default="on", metadata={"help": "on: Eq. 3's stop-gradient on the second prompt | off: none"})
+    # NOTE (not in the paper): Appendix C.5 adds L_div and L_cst to FastTD3's policy loss and gives no weight; we
+    # weigh them by a tenth. Through Eq. 3's sg, L_div moves every prompt's action the same way at every update
+    # (tests/test_focus.py shows it), while -Q's pull on the actions is weak early in a run. At weight 1 that drift
+    # saturated the actor's tanh on walker_walk before the critic could hold it: one fixed action on three of six
+    # joints, stuck below 60 at 350K frames. At a tenth, 3 seeds reached 0.95 x FastTD3's return (results/fasttd3.md).
+    div_scale: float = field(default=0.1, metadata={"help": "weight of L_div (Eq. 3)"})
+    cst_scale: float = field(default=0.1, metadata={"help": "weight of L_cst (Eq. 4)"})
     eval_every: int = field(default=50_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=10, metadata={"help": "evaluation episodes, side by side (0 = none)"})
     log_every: int = field(default=10_000, metadata={"help": "a metrics.jsonl line every this many env frames"})
@@ -101,7 +105,7 @@ PRESETS = {
     "fasttd3": dict(num_envs=128, batch_size=32_768, buffer_size=1024 * 50, action_repeat=1,
                     critic_hidden=1024, actor_hidden=512, pref_hidden=512, eval_every=100_000),
 }
-CHOICES = {"preference": ("on", "off"), "div_sg": ("on", "off")}
+CHOICES = {"preference": ("on", "off")}
 # what a run's networks, replay and environments are built with: a --resume cannot change them
 RUN_SHAPE = {"task", "preference", "num_envs", "buffer_size", "critic_hidden", "actor_hidden", "pref_hidden",
              "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed"}
@@ -369,7 +373,7 @@ class FastTD3(nn.Module):
             # noise an env draws): each KL is then (mean_n - mean_k)^2 / (2 std_max^2), on the means only, as
             # focus.py's L_div with --div_std detach.
             std = torch.full_like(action, cfg.std_max)
-            div = per_pair_and_dim(diversity_loss(action, std, u, detach_target=cfg.div_sg == "on"),
+            div = per_pair_and_dim(diversity_loss(action, std, u),
                                    n_c, self.action_dim)                                   # Eq. 3
             cst = per_pair_and_dim(consistency_loss(action, std, u), n_c, self.action_dim)   # Eq. 4
             metrics.update(L_div=div.item(), L_cst=cst.item(), prompt_density=u_units.mean().item())

@@ -44,7 +44,7 @@ def normal_kl(mean1, std1, mean2, std2):
     # END ASSIGNMENT normal_kl
 
 
-def diversity_loss(mean, std, u, detach_target=True):  # Eq. 3
+def diversity_loss(mean, std, u):  # Eq. 3
     """L_div = sum_i [ - sum_n I(u_n^i = 1) sum_k I(u_k^i = 0) KL[pi(a_n^i | s, u_n) || sg(pi(a_k^i | s, u_k))] ]
 
     mean, std, u: [N_c, B, D] (candidate n, batch, action dimension i). The second distribution is
@@ -54,13 +54,10 @@ def diversity_loss(mean, std, u, detach_target=True):  # Eq. 3
     u the gradient reaches the preference policy through the indicators too (Section 3.3: "we do not stop
     the gradient at u_n"; an indicator function itself has no gradient). Reading them as constants was
     measured and changed the return within the noise (results/sweep.md).
-
-    detach_target=False keeps the gradient on the second distribution too (no sg; fasttd3.py's --div_sg off).
     """
     # BEGIN ASSIGNMENT diversity_loss
-    # pairwise KL, first argument candidate n, second candidate k (detached: the sg, unless detach_target=False)
-    mean_k, std_k = (mean[None].detach(), std[None].detach()) if detach_target else (mean[None], std[None])
-    kl = normal_kl(mean[:, None], std[:, None], mean_k, std_k)                            # [N_c, N_c, B, D]
+    # pairwise KL, first argument candidate n, second (detached) candidate k
+    kl = normal_kl(mean[:, None], std[:, None], mean[None].detach(), std[None].detach())  # [N_c, N_c, B, D]
     selected_vs_not = u[:, None] * (1 - u[None])                                          # [N_c, N_c, B, D]
     return -(selected_vs_not * kl).sum((0, 1, 3)).mean()
     # END ASSIGNMENT diversity_loss

@@ -294,10 +294,15 @@ def test_diversity_loss_with_sg_moves_what_the_prompts_share_and_without_it_does
     way, a drift towards the edge of the box in fasttd3.py); without the sg it is zero, because each KL depends on
     mean_n - mean_k only, and L_div's value is the same either way."""
     mean, std, u = random_inputs(6)
+
+    def without_sg(mean, std, u):   # Eq. 3 with the second distribution not detached
+        kl = normal_kl(mean[:, None], std[:, None], mean[None], std[None])
+        return -(u[:, None] * (1 - u[None]) * kl).sum((0, 1, 3)).mean()
+
     grads, values = {}, {}
-    for detach in (True, False):
+    for detach, loss_fn in ((True, diversity_loss), (False, without_sg)):
         base = torch.zeros(1, *mean.shape[1:], requires_grad=True)
-        loss = diversity_loss(base + mean, std, u, detach_target=detach)
+        loss = loss_fn(base + mean, std, u)
         grads[detach], = torch.autograd.grad(loss, base)
         values[detach] = loss.item()
     assert grads[True].abs().max() > 1e-2

@@ -1,5 +1,5 @@
 # The actor of a fasttd3.py run at its checkpoint, on 2048 replayed states: prompts, |a|, saturation of the tanh,
-# the hidden activations, and how hard -Q and L_div each pull on the actions (their gradients with respect to a).
+# how often each control unit is selected, the hidden activations, and how hard -Q and L_div each pull on the actions (their gradients with respect to a).
 #   PYTHONPATH=. python results/run_logs/fasttd3/actor_saturation.py RUN_DIR
 # A FastTD3 (--preference off) run is read with FastTD3-FOCUS's extra networks fresh, so its prompt lines and the
 # L_div gradient there describe an untrained pi_phi1 and are not meaningful; its |a| and activations are.
@@ -12,7 +12,7 @@ saved = json.loads((run / "config.json").read_text())
 cfg = fasttd3.TD3Config(**{k: v for k, v in saved.items() if k in fasttd3.TD3Config.__dataclass_fields__})
 focus = cfg.preference == "on"
 cfg.preference = "on"   # build the prompt path either way, so that both kinds of run are read the same
-e = envs.make_env(cfg.task); obs_dim, D, units = e.obs_shape[0], e.action_dim, e.control_units; e.close()
+e = envs.make_env(cfg.task); obs_dim, D, units, names = e.obs_shape[0], e.action_dim, e.control_units, e.unit_names; e.close()
 agent = fasttd3.FastTD3(obs_dim, D, units, cfg)
 ck = torch.load(run / "checkpoint.pt", weights_only=True)
 if focus:
@@ -31,6 +31,8 @@ with torch.no_grad():
     a = agent.actor(x, u) if focus else agent.actor(x).expand(4, *b["action"].shape)
     inp = torch.cat([x.expand(4, *x.shape), u], -1) if focus else x
     print("prompt density", round(uu.mean().item(), 3))
+    share = uu.float().mean((0, 1))   # per control unit: the fraction of (prompt, state) draws that select it
+    print("units by how often selected", ", ".join(f"{names[i]} {share[i]:.2f}" for i in share.argsort(descending=True).tolist()))
     print("|a| mean", round(a.abs().mean().item(), 3), "frac |a|>0.99", round((a.abs() > 0.99).float().mean().item(), 3))
     print("a std over states per dim", [round(v, 4) for v in a[0].std(0).tolist()])
     print("a mean per dim", [round(v, 4) for v in a[0].mean(0).tolist()])

@@ -5,7 +5,7 @@
 # LOSS: q (-Q alone), full (-Q + L_div + L_cst), div (L_div + L_cst), div_nosg (the same, Eq. 3 without its sg)
 import sys, json, torch, fasttd3, envs
 from pathlib import Path
-from focus import diversity_loss, consistency_loss, per_pair_and_dim
+from focus import diversity_loss, consistency_loss, normal_kl, per_pair_and_dim
 
 run, mode, K = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 torch.manual_seed(0)
@@ -18,6 +18,11 @@ agent.load_state_dict(ck["agent"])
 replay = fasttd3.TransitionReplay(cfg.num_envs, cfg.buffer_size, obs_dim, D)
 replay.load_state_dict(ck["replay"])
 agent.critic.requires_grad_(False)
+
+
+def diversity_without_sg(mean, std, u):   # focus.diversity_loss with the second distribution not detached
+    kl = normal_kl(mean[:, None], std[:, None], mean[None], std[None])
+    return -(u[:, None] * (1 - u[None]) * kl).sum((0, 1, 3)).mean()
 
 
 def q_of(x, a):
@@ -43,7 +48,7 @@ for k in range(1, K + 1):
     u, _, _ = agent.prompts(x, g, n=cfg.n_c)
     a = agent.actor(x, u)
     std = torch.full_like(a, cfg.std_max)
-    div = per_pair_and_dim(diversity_loss(a, std, u, detach_target=mode != "div_nosg"), cfg.n_c, D)
+    div = per_pair_and_dim((diversity_loss if mode != "div_nosg" else diversity_without_sg)(a, std, u), cfg.n_c, D)
     cst = per_pair_and_dim(consistency_loss(a, std, u), cfg.n_c, D)
     q = q_of(x, a[0]).mean()
     loss = {"q": -q, "full": -q + div + cst, "div": div + cst, "div_nosg": div + cst}[mode]
