@@ -88,7 +88,8 @@ class TD3Config:
     # weigh them by a tenth. Through Eq. 3's sg, L_div moves every prompt's action the same way at every update
     # (tests/test_focus.py shows it), while -Q's pull on the actions is weak early in a run. At weight 1 that drift
     # saturated the actor's tanh on walker_walk before the critic could hold it: one fixed action on three of six
-    # joints, stuck below 60 at 350K frames. At a tenth, 3 seeds reached 0.95 x FastTD3's return (results/fasttd3.md).
+    # joints, stuck below 60 at 350K frames. At a tenth no seed of 3 stuck, and their mean was level with FastTD3's
+    # within the seeds' spread (results/fasttd3.md).
     div_scale: float = field(default=0.1, metadata={"help": "weight of L_div (Eq. 3)"})
     cst_scale: float = field(default=0.1, metadata={"help": "weight of L_cst (Eq. 4)"})
     eval_every: int = field(default=50_000, metadata={"help": "evaluate every this many env frames"})
