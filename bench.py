@@ -733,10 +733,11 @@ PIXEL_TARGETS = {100_000: {"cartpole_balance": 800, "walker_stand": 600, "ball_i
 MIN_EVAL_EPISODES = 10
 # fasttd3.py's runs (fasttd3_rung/, TASK-focus-sS for FastTD3-FOCUS, TASK-flat-sS for FastTD3 with --preference
 # off): issue 53's target for FastTD3 on walker_walk, and the published returns it quotes on humanoid_stand
-# (TD-MPC2's results/ CSVs; SAC as TD-MPC2 reports it).
+# (TD-MPC2's results/ CSVs; SAC as TD-MPC2 reports it), with 1M frames read from the same CSVs (mean of 3 seeds).
 FASTTD3_TARGETS = {"walker_walk": 500}
 FASTTD3_PUBLISHED = {100_000: {"TD-MPC2": {"humanoid_stand": 6}},
-                     500_000: {"TD-MPC2": {"humanoid_stand": 422}, "SAC": {"humanoid_stand": 5}}}
+                     500_000: {"TD-MPC2": {"humanoid_stand": 422}, "SAC": {"humanoid_stand": 5}},
+                     1_000_000: {"TD-MPC2": {"humanoid_stand": 664}, "SAC": {"humanoid_stand": 6}}}
 
 
 def rung_cells(folder, task, variant, steps):
