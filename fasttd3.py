@@ -46,7 +46,7 @@ from types import SimpleNamespace
 import torch
 import torch.nn as nn
 
-from focus import PreferencePolicy, consistency_loss, diversity_loss, per_pair_and_dim
+from focus import PreferencePolicy, ReturnNorm, consistency_loss, diversity_loss, per_pair_and_dim
 
 
 # =============================================================================================
@@ -92,6 +92,7 @@ class TD3Config:
     # within the seeds' spread (results/fasttd3.md).
     div_scale: float = field(default=0.1, metadata={"help": "weight of L_div (Eq. 3)"})
     cst_scale: float = field(default=0.1, metadata={"help": "weight of L_cst (Eq. 4)"})
+    div_gate: str = field(default="off", metadata={"help": "on: L_div, L_cst also times min(1, P95 - P5 of Q), train.py's gate (experiment)"})
     eval_every: int = field(default=50_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=10, metadata={"help": "evaluation episodes, side by side (0 = none)"})
     log_every: int = field(default=10_000, metadata={"help": "a metrics.jsonl line every this many env frames"})
@@ -106,10 +107,10 @@ PRESETS = {
     "fasttd3": dict(num_envs=128, batch_size=32_768, buffer_size=1024 * 50, action_repeat=1,
                     critic_hidden=1024, actor_hidden=512, pref_hidden=512, eval_every=100_000),
 }
-CHOICES = {"preference": ("on", "off")}
+CHOICES = {"preference": ("on", "off"), "div_gate": ("on", "off")}
 # what a run's networks, replay and environments are built with: a --resume cannot change them
 RUN_SHAPE = {"task", "preference", "num_envs", "buffer_size", "critic_hidden", "actor_hidden", "pref_hidden",
-             "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed"}
+             "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed", "div_gate"}
 
 
 # =============================================================================================
@@ -306,6 +307,8 @@ class FastTD3(nn.Module):
             pref_cfg = SimpleNamespace(hidden=cfg.pref_hidden, mlp_layers=2, prompt_sampler="bernoulli", topk_frac=0.1)
             self.preference = PreferencePolicy(obs_dim, control_units, action_dim, pref_cfg)
             actor_params += list(self.preference.parameters())
+            if cfg.div_gate == "on":   # EMAs of P5 and P95 of Q at the actor's actions (train.py: of the returns)
+                self.qnorm = ReturnNorm()
         self.actor_opt = torch.optim.AdamW(actor_params, lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay)
 
@@ -380,7 +383,12 @@ class FastTD3(nn.Module):
             metrics.update(L_div=div.item(), L_cst=cst.item(), prompt_density=u_units.mean().item())
         else:
             div = cst = torch.zeros((), device=obs.device)
-        loss = td3_focus_actor_loss(q, div, cst, cfg.div_scale, cfg.cst_scale)
+        gate = 1.0
+        if self.focus and cfg.div_gate == "on":   # experiment: train.py's gate, min(1, P95 - P5), on Q
+            self.qnorm.update(q)
+            gate = self.qnorm.spread().clamp(0.0, 1.0).item()
+            metrics["div_gate"] = gate
+        loss = td3_focus_actor_loss(q, div, cst, cfg.div_scale * gate, cfg.cst_scale * gate)
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_opt.step()

@@ -125,6 +125,19 @@ def test_l_div_and_l_cst_reach_the_preference_policy_through_the_straight_throug
     assert pref_grad(agent) == 0
 
 
+def test_div_gate_holds_l_div_and_l_cst_off_until_the_critic_values_spread(monkeypatch):
+    """--div_gate on (an experiment): L_div and L_cst are weighed by min(1, P95 - P5) of Q at the actor's actions,
+    EMAs as train.py's gate on the returns. Q the same in every state: the gate is 0, and the actor step leaves
+    pi_phi1 alone; Q spread over thousands: the gate is 1, and L_div and L_cst reach pi_phi1 again."""
+    for offsets, gate in ((torch.zeros(8), 0.0), (torch.arange(8.0) * 1000, 1.0)):
+        agent, batch = small_agent(div_gate="on")
+        monkeypatch.setattr(agent.critic, "value", lambda logits, o=offsets: 0.0 * logits.sum(-1) + o)
+        m = agent.update_actor(batch, torch.Generator().manual_seed(2))
+        assert m["div_gate"] == pytest.approx(gate)
+        assert (pref_grad(agent) > 0) == (gate > 0)
+    assert not hasattr(small_agent()[0], "qnorm")   # off (the default): no EMAs, checkpoints as before
+
+
 @pytest.mark.td3_focus_actor_loss
 def test_the_return_reaches_the_preference_policy_too():
     """With L_div and L_cst off, -Q alone moves pi_phi1 (through the prompt in pi_phi2's input)."""
