@@ -784,8 +784,8 @@ def bench_rung(args):
              f"+- population std over seeds (the seeds in brackets); {ratio} +- its standard error (delta "
              f"method). Bold: {bold}. Minutes: wall clock per run up to that evaluation, the mean of the runs that went "
              "two side by side at one thread each; a run alone on the machine (two threads) is given apart.", "",
-             f"| task | {labels[0]} | {labels[1]} | {ratio} | random policy | " + " | ".join(head) +
-             f" | minutes per run ({ratio}) |",
+             f"| task | {labels[0]} | {labels[1]} | {ratio} | random policy | " + "".join(h + " | " for h in head) +
+             f"minutes per run ({ratio}) |",
              "| --- " * (6 + len(head)) + "|"]
     out = {}
     for task in args.tasks:

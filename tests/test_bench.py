@@ -594,5 +594,11 @@ def test_targets_rung_table_of_fasttd3_reads_fasttd3_rung_with_its_labels_target
                    "not measured | not quoted | not quoted | 30 / 20 |")
     row = next(line for line in lines if line.startswith("| humanoid_stand |"))
     assert "| not run | 8.0 (0) |" in row and "| about 422 | about 5 |" in row
+    # a rung nothing was published at: no reference columns, and the header has as many cells as the rule under it
+    rung_log(logs, "humanoid_stand", "flat", 1, {1_500_000: (7.0, 4000.0)}, folder="fasttd3_rung")
+    bench.main(["targets", "--logs", str(logs), "--rung", "1500000", "--fasttd3"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    header, rule = next((line, after) for line, after in zip(lines, lines[1:]) if line.startswith("| task |"))
+    assert "published" not in header and header.count("|") == rule.count("|")
     with pytest.raises(SystemExit):
         bench.main(["targets", "--logs", str(logs), "--fasttd3"])
