@@ -89,7 +89,8 @@ class TD3Config:
     # (tests/test_focus.py shows it), while -Q's pull on the actions is weak early in a run. At weight 1 that drift
     # saturated the actor's tanh on walker_walk before the critic could hold it: one fixed action on three of six
     # joints, stuck below 60 at 350K frames. At a tenth no seed of 3 stuck, and their mean was level with FastTD3's
-    # within the seeds' spread (results/fasttd3.md).
+    # within the seeds' spread. Not a cure where the reward stays near 0: on humanoid_stand a tenth still won
+    # against -Q and went to the corners (--div_gate is the experiment for that; results/fasttd3.md).
     div_scale: float = field(default=0.1, metadata={"help": "weight of L_div (Eq. 3)"})
     cst_scale: float = field(default=0.1, metadata={"help": "weight of L_cst (Eq. 4)"})
     div_gate: str = field(default="off", metadata={"help": "on: L_div, L_cst also times min(1, P95 - P5 of Q), train.py's gate (experiment)"})
