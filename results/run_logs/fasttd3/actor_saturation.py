@@ -1,5 +1,6 @@
 # The actor of a fasttd3.py run at its checkpoint, on 2048 replayed states: prompts, |a|, saturation of the tanh,
-# how often each control unit is selected, the hidden activations, and how hard -Q and L_div each pull on the actions (their gradients with respect to a).
+# how often each control unit is selected, the hidden activations, and how hard -Q and L_div each pull on the
+# actions (their gradients with respect to a).
 #   PYTHONPATH=. python results/run_logs/fasttd3/actor_saturation.py RUN_DIR
 # A FastTD3 (--preference off) run is read with FastTD3-FOCUS's extra networks fresh, so its prompt lines and the
 # L_div gradient there describe an untrained pi_phi1 and are not meaningful; its |a| and activations are.

@@ -3,20 +3,15 @@
 # over 2048 replayed states (0: one fixed action whatever the state), the mean action, and the critic's Q there.
 #   PYTHONPATH=. python results/run_logs/fasttd3/l_div_probe.py RUN_DIR LOSS K
 # LOSS: q (-Q alone), full (-Q + L_div + L_cst), div (L_div + L_cst), div_nosg (the same, Eq. 3 without its sg)
-import sys, json, torch, fasttd3, envs
+import sys, torch
 from pathlib import Path
 from focus import diversity_loss, consistency_loss, normal_kl, per_pair_and_dim
+from load_run import load_run
 
 run, mode, K = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 torch.manual_seed(0)
-saved = json.loads((run / "config.json").read_text())
-cfg = fasttd3.TD3Config(**{k: v for k, v in saved.items() if k in fasttd3.TD3Config.__dataclass_fields__})
-e = envs.make_env(cfg.task); obs_dim, D, units = e.obs_shape[0], e.action_dim, e.control_units; e.close()
-agent = fasttd3.FastTD3(obs_dim, D, units, cfg)
-ck = torch.load(run / "checkpoint.pt", weights_only=True)
-agent.load_state_dict(ck["agent"])
-replay = fasttd3.TransitionReplay(cfg.num_envs, cfg.buffer_size, obs_dim, D)
-replay.load_state_dict(ck["replay"])
+cfg, agent, replay, _ = load_run(run)
+D = agent.action_dim
 agent.critic.requires_grad_(False)
 
 

@@ -1,17 +1,12 @@
 # P5 / P50 / P95 of a fasttd3.py run's clipped double Q at its actor's actions, over 1024 replayed states of its
 # checkpoint, and the replay's reward: how far the critic's values spread (what --div_gate weighs L_div and L_cst by).
 #   PYTHONPATH=. python results/run_logs/fasttd3/q_spread.py RUN_DIR
-import sys, json, torch, fasttd3, envs
+import sys, torch
 from pathlib import Path
+from load_run import load_run
+
 run = Path(sys.argv[1])
-saved = json.loads((run / "config.json").read_text())
-cfg = fasttd3.TD3Config(**{k: v for k, v in saved.items() if k in fasttd3.TD3Config.__dataclass_fields__})
-e = envs.make_env(cfg.task); obs_dim, D, units = e.obs_shape[0], e.action_dim, e.control_units; e.close()
-agent = fasttd3.FastTD3(obs_dim, D, units, cfg)
-ck = torch.load(run / "checkpoint.pt", weights_only=True)
-agent.load_state_dict(ck["agent"])
-replay = fasttd3.TransitionReplay(cfg.num_envs, cfg.buffer_size, obs_dim, D)
-replay.load_state_dict(ck["replay"])
+cfg, agent, replay, ck = load_run(run)
 g = torch.Generator().manual_seed(0)
 b = replay.sample(1024, g)
 x = agent.norm(b["obs"])
