@@ -90,10 +90,9 @@ class TD3Config:
     # saturated the actor's tanh on walker_walk before the critic could hold it: one fixed action on three of six
     # joints, stuck below 60 at 350K frames. At a tenth no seed of 3 stuck, and their mean was level with FastTD3's
     # within the seeds' spread. Not a cure where the reward stays near 0: on humanoid_stand a tenth still won
-    # against -Q and went to the corners (--div_gate is the experiment for that; results/fasttd3.md).
+    # against -Q and went to the corners, hence the gate on Q (FastTD3.update_actor, a NOTE there).
     div_scale: float = field(default=0.1, metadata={"help": "weight of L_div (Eq. 3)"})
     cst_scale: float = field(default=0.1, metadata={"help": "weight of L_cst (Eq. 4)"})
-    div_gate: str = field(default="off", metadata={"help": "on: L_div, L_cst also times min(1, P95 - P5 of Q), train.py's gate (experiment)"})
     eval_every: int = field(default=50_000, metadata={"help": "evaluate every this many env frames"})
     eval_episodes: int = field(default=10, metadata={"help": "evaluation episodes, side by side (0 = none)"})
     log_every: int = field(default=10_000, metadata={"help": "a metrics.jsonl line every this many env frames"})
@@ -108,10 +107,10 @@ PRESETS = {
     "fasttd3": dict(num_envs=128, batch_size=32_768, buffer_size=1024 * 50, action_repeat=1,
                     critic_hidden=1024, actor_hidden=512, pref_hidden=512, eval_every=100_000),
 }
-CHOICES = {"preference": ("on", "off"), "div_gate": ("on", "off")}
+CHOICES = {"preference": ("on", "off")}
 # what a run's networks, replay and environments are built with: a --resume cannot change them
 RUN_SHAPE = {"task", "preference", "num_envs", "buffer_size", "critic_hidden", "actor_hidden", "pref_hidden",
-             "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed", "div_gate"}
+             "num_atoms", "v_min", "v_max", "action_repeat", "n_c", "seed"}
 
 
 # =============================================================================================
@@ -308,8 +307,7 @@ class FastTD3(nn.Module):
             pref_cfg = SimpleNamespace(hidden=cfg.pref_hidden, mlp_layers=2, prompt_sampler="bernoulli", topk_frac=0.1)
             self.preference = PreferencePolicy(obs_dim, control_units, action_dim, pref_cfg)
             actor_params += list(self.preference.parameters())
-            if cfg.div_gate == "on":   # EMAs of P5 and P95 of Q at the actor's actions (train.py: of the returns)
-                self.qnorm = ReturnNorm()
+            self.qnorm = ReturnNorm()   # EMAs of P5 and P95 of Q at the actor's actions, for the gate
         self.actor_opt = torch.optim.AdamW(actor_params, lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay)
 
@@ -385,7 +383,13 @@ class FastTD3(nn.Module):
         else:
             div = cst = torch.zeros((), device=obs.device)
         gate = 1.0
-        if self.focus and cfg.div_gate == "on":   # experiment: train.py's gate, min(1, P95 - P5), on Q
+        if self.focus:
+            # NOTE (not in the paper): L_div and L_cst are weighed by gate = min(1, P95 - P5 of Q), train.py's
+            # gate on the spread of the returns: train.py's actor loss -V / max(1, S) + min(1, S) (L_div + L_cst)
+            # / max(1, S), times max(1, S), is -V + gate (L_div + L_cst). While the critic's values hardly differ
+            # (humanoid_stand, whose reward is near 0 while it lies on the floor) -Q barely pulls on the actions,
+            # and without the gate L_div alone drove the actor into the corners of the action box, where its tanh
+            # passes no gradient. On walker_walk the gate is 1 from about 50K frames on (results/fasttd3.md).
             self.qnorm.update(q)
             gate = self.qnorm.spread().clamp(0.0, 1.0).item()
             metrics["div_gate"] = gate
@@ -610,7 +614,8 @@ def parse_args(argv=None):
         base = {**json.loads(path.read_text()), "logdir": args.resume}
         unknown = set(base) - {f.name for f in dataclasses.fields(TD3Config)}
         if unknown:
-            parser.error(f"{path}: unknown keys {sorted(unknown)}: not a fasttd3.py run")
+            parser.error(f"{path}: unknown keys {sorted(unknown)}: not a run of this fasttd3.py (an older "
+                         f"version's, whose options are gone, or another program's)")
         fixed = sorted(k for k in explicit if k in RUN_SHAPE and explicit[k] != base[k])
         if fixed:
             parser.error(f"--resume keeps the run's {', '.join('--' + k for k in fixed)}: its networks, replay and "

@@ -7,6 +7,7 @@ and the command line's errors.
 
 Assignment markers: c51_projection, td3_focus_actor_loss.
 """
+import dataclasses
 import json
 import math
 
@@ -104,13 +105,20 @@ def pref_grad(agent):
     return sum(p.grad.abs().sum().item() for p in agent.preference.parameters() if p.grad is not None)
 
 
+def open_gate(agent):
+    """The gate's EMAs as if Q had spread by 10: it stays 1 over the next update (0.99 * 10 > 1)."""
+    agent.qnorm.hi.fill_(10.0)
+    return agent
+
+
 @pytest.mark.td3_focus_actor_loss
 def test_l_div_and_l_cst_reach_the_preference_policy_through_the_straight_through_prompt(monkeypatch):
-    """With the critic's values held at zero (no return to follow), the actor step's gradient on pi_phi1
-    comes from L_div and L_cst alone: it is there with their weights at 1, through the straight-through u
-    (in the actor's input and in Eq. 3-4's indicators), and it is zero with both weights at 0."""
+    """With the critic's values held at zero (no return to follow) and the gate open, the actor step's gradient
+    on pi_phi1 comes from L_div and L_cst alone: it is there with their weights at 1, through the straight-through
+    u (in the actor's input and in Eq. 3-4's indicators), and it is zero with both weights at 0."""
     for div_scale, cst_scale, reaches in ((1.0, 1.0, True), (1.0, 0.0, True), (0.0, 1.0, True), (0.0, 0.0, False)):
         agent, batch = small_agent(div_scale=div_scale, cst_scale=cst_scale)
+        open_gate(agent)
         monkeypatch.setattr(agent.critic, "value", lambda logits: 0.0 * logits.sum(-1))
         m = agent.update_actor(batch, torch.Generator().manual_seed(2))
         assert {"L_div", "L_cst", "prompt_density"} <= m.keys()
@@ -118,6 +126,7 @@ def test_l_div_and_l_cst_reach_the_preference_policy_through_the_straight_throug
     # with u detached (no straight-through) L_div and L_cst leave pi_phi1 alone: the path is the estimator's
     import focus
     agent, batch = small_agent()
+    open_gate(agent)
     monkeypatch.setattr(agent.critic, "value", lambda logits: 0.0 * logits.sum(-1))
     monkeypatch.setattr(focus, "straight_through_bernoulli",
                         lambda probs, generator=None: (torch.rand(probs.shape, generator=generator) < probs).float())
@@ -125,17 +134,17 @@ def test_l_div_and_l_cst_reach_the_preference_policy_through_the_straight_throug
     assert pref_grad(agent) == 0
 
 
-def test_div_gate_holds_l_div_and_l_cst_off_until_the_critic_values_spread(monkeypatch):
-    """--div_gate on (an experiment): L_div and L_cst are weighed by min(1, P95 - P5) of Q at the actor's actions,
+def test_the_gate_holds_l_div_and_l_cst_off_until_the_critic_values_spread(monkeypatch):
+    """The gate: L_div and L_cst are weighed by min(1, P95 - P5) of Q at the actor's actions,
     EMAs as train.py's gate on the returns. Q the same in every state: the gate is 0, and the actor step leaves
     pi_phi1 alone; Q spread over thousands: the gate is 1, and L_div and L_cst reach pi_phi1 again."""
     for offsets, gate in ((torch.zeros(8), 0.0), (torch.arange(8.0) * 1000, 1.0)):
-        agent, batch = small_agent(div_gate="on")
+        agent, batch = small_agent()
         monkeypatch.setattr(agent.critic, "value", lambda logits, o=offsets: 0.0 * logits.sum(-1) + o)
         m = agent.update_actor(batch, torch.Generator().manual_seed(2))
         assert m["div_gate"] == pytest.approx(gate)
         assert (pref_grad(agent) > 0) == (gate > 0)
-    assert not hasattr(small_agent()[0], "qnorm")   # off (the default): no EMAs, checkpoints as before
+    assert not hasattr(small_agent(preference="off")[0], "qnorm")   # vanilla FastTD3: no gate, no EMAs
 
 
 @pytest.mark.td3_focus_actor_loss
@@ -261,3 +270,15 @@ def test_a_corrupt_checkpoint_or_a_resume_that_changes_the_run_is_a_clear_error(
     with pytest.raises(SystemExit) as e:
         fasttd3.main(["--resume", str(d), "--steps", "400"])
     assert e.value.code == 2 and "cannot be loaded" in capsys.readouterr().err
+
+
+def test_resuming_a_run_of_an_older_fasttd3_with_a_removed_option_is_a_clear_error(tmp_path, capsys):
+    """A config.json with a key this fasttd3.py does not have (an option since removed, as --div_gate): exit 2
+    with a message that names the key, before anything is built."""
+    d = tmp_path / "old"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({**dataclasses.asdict(fasttd3.TD3Config()), "div_gate": "off"}))
+    with pytest.raises(SystemExit) as e:
+        fasttd3.main(["--resume", str(d)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "unknown keys ['div_gate']" in err and "an older version's" in err

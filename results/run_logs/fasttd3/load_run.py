@@ -10,7 +10,9 @@ def load_run(run):
     e = envs.make_env(cfg.task); obs_dim, D, units = e.obs_shape[0], e.action_dim, e.control_units; e.close()
     agent = fasttd3.FastTD3(obs_dim, D, units, cfg)
     ck = torch.load(run / "checkpoint.pt", weights_only=True)
-    agent.load_state_dict(ck["agent"])
+    # runs made before the gate on Q was the default have no gate EMAs (qnorm.lo, qnorm.hi): they start at 0
+    missing, unexpected = agent.load_state_dict(ck["agent"], strict=False)
+    assert not unexpected and set(missing) <= {"qnorm.lo", "qnorm.hi"}, (missing, unexpected)
     replay = fasttd3.TransitionReplay(cfg.num_envs, cfg.buffer_size, obs_dim, D)
     replay.load_state_dict(ck["replay"])
     return cfg, agent, replay, ck

@@ -1,5 +1,5 @@
 # P5 / P50 / P95 of a fasttd3.py run's clipped double Q at its actor's actions, over 1024 replayed states of its
-# checkpoint, and the replay's reward: how far the critic's values spread (what --div_gate weighs L_div and L_cst by).
+# checkpoint, and the replay's reward: how far the critic's values spread (what the gate weighs L_div and L_cst by).
 #   PYTHONPATH=. python results/run_logs/fasttd3/q_spread.py RUN_DIR
 import sys, torch
 from pathlib import Path
