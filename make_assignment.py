@@ -161,8 +161,9 @@ def where(found, name):
 # The handout: written from the source's docstrings and the tests' own descriptions, so it cannot drift
 # ----------------------------------------------------------------------------------------------
 
-END_TO_END = ("python -m pytest -m end_to_end",                            # a small model, 400 frames
-              "python train.py --task cartpole_balance --config tiny --steps 3000 --logdir runs/check")   # tiny preset
+END_TO_END = ("python -m pytest -m end_to_end",                                  # a small model, 400 frames
+              "python train.py --task cartpole_balance --config tiny --steps 4000 --prefill 1000"  # the tiny preset
+              " --logdir runs/check")
 
 
 def marked_tests(root=ROOT):
