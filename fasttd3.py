@@ -14,8 +14,9 @@ FastTD3-FOCUS (Appendix C.5) keeps all of that and changes the policy only:
     Eq. 2   u ~ pi_phi1(s)            a 3-layer MLP, one Bernoulli logit per control unit (focus.PreferencePolicy)
             a = pi_phi2(s, u)         FastTD3's actor, with the prompt u as an extra input
     Eq. 3-4 L_div, L_cst              focus.diversity_loss / consistency_loss over N_c prompts of each state
-    actor loss = - min(Q1, Q2)(s, pi_phi2(s, u))  +  L_div  +  L_cst            (td3_focus_actor_loss;
-                 u: the first of the N_c prompts, as FastTD3's loss takes one action per state)
+    actor loss = - min(Q1, Q2)(s, pi_phi2(s, u))  +  w (L_div  +  L_cst)        (td3_focus_actor_loss;
+                 u: the first of the N_c prompts, as FastTD3's loss takes one action per state;
+                 w = 0.1 * min(1, P95 - P5 of Q): a tenth, gated as train.py gates them, NOTEs below)
 
 with no world model and no planning, so the comparison with FastTD3 isolates Eq. 2-4 (Fig. 4, Fig. 16).
 The prompt reaches pi_phi1 straight through (focus.straight_through_bernoulli), by the actor's input and by
