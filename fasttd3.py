@@ -381,10 +381,6 @@ class FastTD3(nn.Module):
                                    n_c, self.action_dim)                                   # Eq. 3
             cst = per_pair_and_dim(consistency_loss(action, std, u), n_c, self.action_dim)   # Eq. 4
             metrics.update(L_div=div.item(), L_cst=cst.item(), prompt_density=u_units.mean().item())
-        else:
-            div = cst = torch.zeros((), device=obs.device)
-        gate = 1.0
-        if self.focus:
             # NOTE (not in the paper): L_div and L_cst are weighed by gate = min(1, P95 - P5 of Q), train.py's
             # gate on the spread of the returns: train.py's actor loss -V / max(1, S) + min(1, S) (L_div + L_cst)
             # / max(1, S), times max(1, S), is -V + gate (L_div + L_cst). While the critic's values hardly differ
@@ -394,6 +390,9 @@ class FastTD3(nn.Module):
             self.qnorm.update(q)
             gate = self.qnorm.spread().clamp(0.0, 1.0).item()
             metrics["div_gate"] = gate
+        else:
+            div = cst = torch.zeros((), device=obs.device)
+            gate = 1.0
         loss = td3_focus_actor_loss(q, div, cst, cfg.div_scale * gate, cfg.cst_scale * gate)
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
