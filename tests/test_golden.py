@@ -3,25 +3,35 @@
 A change that must not move the numbers (a refactor, a knob removed, a rename) proves it here instead of
 with 50K-frame re-runs. Recorded by
 
-    python tests/test_golden.py          # writes tests/golden.json
+    python tests/test_golden.py          # writes this machine's record into tests/golden.json
 
-on the commit named in golden.json. Three things are checked, each to the bit:
+on the commit that each record names. Three things are checked, each to the bit:
   - two seeded updates (world model, then actor-critic: train.update) of FOCUS at the tiny defaults, and
     two of its flat variant (--preference off): every logged loss and gradient norm, and a checksum of
     every parameter and optimiser moment afterwards;
   - the metrics.jsonl rows of a short seeded run of train.py at the tiny defaults (prefill, updates, SMC
     evaluations), every key but the timings.
 
-Bits are only defined for one set of CPU kernels: on a machine whose torch picks other SIMD kernels
-(torch.backends.cpu.get_cpu_capability()) the comparison falls back to a relative tolerance of 1e-5.
-Re-record only on purpose, when a change is meant to move the numbers, and say so in the commit.
+Bits are only defined for one set of CPU kernels, so golden.json holds one record per kernel set that
+torch picks (torch.backends.cpu.get_cpu_capability(): AVX2, AVX512, ...). A tolerance is no substitute:
+on AVX512 the first update differs from AVX2's in the 7th digit, and 800 frames of RL (actions, episodes,
+evaluations) carry that to 6% in a return. (MKL picks its matrix kernels by the processor too, so
+ATEN_CPU_CAPABILITY=avx2 on an AVX512 machine does not give AVX2's bits.) On a machine whose kernel set
+has no record the tests skip and say so. To add one, record in a worktree of the commit that the other
+records name, as they were recorded:
+
+    git worktree add /tmp/golden <commit> && cp tests/test_golden.py /tmp/golden/tests/
+    cd /tmp/golden && python tests/test_golden.py    # adds this machine's record to its tests/golden.json
+
+then copy that record into this golden.json. Re-record every kernel set only on purpose, when a change is
+meant to move the numbers, and say so in the commit.
 """
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 HERE = Path(__file__).resolve().parent
@@ -104,53 +114,58 @@ def record(tmp):
     torch.set_num_threads(1)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
-    return {"commit": commit, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "torch": torch.__version__,
+    return {"commit": commit, "torch": torch.__version__,
             "focus_updates": two_updates([]), "flat_updates": two_updates(["--preference", "off"]),
             "run": short_run(Path(tmp) / "run")}
 
 
-def assert_same(got, want, exact, where="golden"):
-    """Every number the same (bit for bit when exact), every key and list length the same."""
+def assert_same(got, want, where="golden"):
+    """Every number the same to the bit, every key and list length the same."""
     if isinstance(want, dict):
         assert isinstance(got, dict) and sorted(got) == sorted(want), \
             f"{where}: keys differ: extra {sorted(set(got) - set(want))}, missing {sorted(set(want) - set(got))}"
         for k in want:
-            assert_same(got[k], want[k], exact, f"{where}.{k}")
+            assert_same(got[k], want[k], f"{where}.{k}")
     elif isinstance(want, list):
         assert isinstance(got, list) and len(got) == len(want), f"{where}: length {len(got)} != {len(want)}"
         for i, (g, w) in enumerate(zip(got, want)):
-            assert_same(g, w, exact, f"{where}[{i}]")
+            assert_same(g, w, f"{where}[{i}]")
     elif isinstance(want, float) and not isinstance(want, bool):
-        ok = got == want if exact else math.isclose(got, want, rel_tol=1e-5, abs_tol=1e-7)
-        assert ok, f"{where}: {got!r} != {want!r} (recorded)"
+        assert got == want, f"{where}: {got!r} != {want!r} (recorded)"
     else:
         assert got == want, f"{where}: {got!r} != {want!r} (recorded)"
 
 
 def golden():
-    return json.loads(GOLDEN.read_text())
-
-
-def exact():
-    return torch.backends.cpu.get_cpu_capability() == golden()["cpu_capability"]
+    """This machine's kernel set's record; the test skips where there is none."""
+    records, kernels = json.loads(GOLDEN.read_text()), torch.backends.cpu.get_cpu_capability()
+    if kernels not in records:
+        pytest.skip(f"golden.json has no record for torch's {kernels} kernels (it has {', '.join(records)}); "
+                    f"the module docstring says how to add one")
+    return records[kernels]
 
 
 def test_two_focus_updates_at_the_tiny_defaults_are_unchanged():
-    assert_same(two_updates([]), golden()["focus_updates"], exact(), "focus_updates")
+    want = golden()["focus_updates"]    # (first: it skips where there is no record)
+    assert_same(two_updates([]), want, "focus_updates")
 
 
 def test_two_flat_updates_at_the_tiny_defaults_are_unchanged():
-    assert_same(two_updates(["--preference", "off"]), golden()["flat_updates"], exact(), "flat_updates")
+    want = golden()["flat_updates"]
+    assert_same(two_updates(["--preference", "off"]), want, "flat_updates")
 
 
 def test_a_short_run_at_the_tiny_defaults_logs_the_same_rows(tmp_path):
-    assert_same(short_run(tmp_path / "run"), golden()["run"], exact(), "run")
+    want = golden()["run"]
+    assert_same(short_run(tmp_path / "run"), want, "run")
 
 
 if __name__ == "__main__":
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
         data = record(tmp)
-    GOLDEN.write_text(json.dumps(data, indent=1) + "\n")
-    print(f"wrote {GOLDEN}: commit {data['commit']}, {len(data['run'])} run rows, cpu {data['cpu_capability']}")
+    kernels = torch.backends.cpu.get_cpu_capability()
+    records = json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {}
+    records[kernels] = data
+    GOLDEN.write_text(json.dumps(records, indent=1) + "\n")
+    print(f"wrote the {kernels} record of {GOLDEN}: commit {data['commit']}, {len(data['run'])} run rows")
