@@ -62,9 +62,9 @@ def posterior_states(wm, batch, generator):
 def load_run(run):
     """A trained run's (config, world model, agent, replay) from DIR/config.json and DIR/checkpoint.pt, on CPU."""
     from config import load_config
-    from train import build as build_run, load_checkpoint
+    from train import build as build_run, env_options, load_checkpoint
     cfg = dataclasses.replace(load_config(f"{run}/config.json"), device="cpu")
-    env = envs.make_env(cfg.task)
+    env = envs.make_env(cfg.task, **env_options(cfg))   # the run's observations and control units
     wm, agent = build_run(cfg, env)
     env.close()
     replay = Replay(cfg.replay_capacity)

@@ -137,3 +137,18 @@ def test_optimism_reads_the_replay_and_the_reward_model_of_the_run(finished_run,
             assert v is None or (math.isfinite(v) and -20 <= v <= 20)
     assert 0.0 <= out["imagined_hit_rate"] <= 1.0 and math.isfinite(out["imagined_reward_per_step"])
     assert "| posterior |" in text and "the policy's imagination" in text
+
+
+@pytest.mark.end_to_end
+def test_diagnostics_load_a_pixel_run_with_its_own_observations(tmp_path, capsys):
+    """diagnose.py builds a run's world model for the run's observations (pixels at its --size here, not the
+    task's state vector), so its checkpoint loads, and wmfit fits a fresh pixel world model on its replay (ten
+    random episodes of 100 decisions: wmfit holds the tenth out and reports on windows of 64 steps)."""
+    from test_train import run
+    d = run(tmp_path, "--obs", "pixels", "--size", "16", "--steps", "2000", "--prefill", "2000",
+            "--episode_frames", "200", "--eval_every", "100000", "--eval_episodes", "1")
+    cfg, wm, _, replay = diagnose.load_run(d)
+    assert wm.pixels and replay.episodes[0]["obs"].shape[1:] == (3, 16, 16)
+    diagnose.main(["wmfit", str(d), "--updates", "2", "--every", "1"])
+    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"]
+    assert [r["updates"] for r in rows] == [1, 2] and all(math.isfinite(r["reward_mae"]) for r in rows)
