@@ -23,7 +23,8 @@ else:   # vanilla actor: no prompt inputs; read it into an Actor without them
     agent.load_state_dict(ck["agent"], strict=False)
 replay = fasttd3.TransitionReplay(cfg.num_envs, cfg.buffer_size, obs_dim, D)
 replay.load_state_dict(ck["replay"])
-print(run.name, "frames", ck["counters"]["env_steps"], "preference", "on" if focus else "off")
+print(run.name, "frames", ck["counters"]["env_steps"], "preference", "on" if focus else
+      "off (its prompt and L_div lines read a fresh, untrained pi_phi1: not meaningful)")
 g = torch.Generator().manual_seed(0)
 b = replay.sample(2048, g)
 x = agent.norm(b["obs"])
