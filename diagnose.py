@@ -299,7 +299,7 @@ def acfit(args):
     needs), so a set that names no flag keeps the run's flags: on a run trained with --n_c 1, "defaults"
     is a learner with N_c = 1 too (add --extra "--n_c 4" for FOCUS's)."""
     from config import parse_args
-    from train import run_eval
+    from train import env_options, run_eval
     run_cfg, wm, _, replay = load_run(args.run)
     wm.requires_grad_(False)
     print(f"{args.run}: fresh actor-critics, {args.updates} updates each on its frozen world model and "
@@ -307,7 +307,7 @@ def acfit(args):
     print("| set | seed | imagined return (last 10%) | std at real states | prompt density | eval, policy | eval, SMC |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     rows = []
-    env = envs.make_env(run_cfg.task)   # sizes and control units for the fresh agents: the run's task for every set
+    env = envs.make_env(run_cfg.task, **env_options(run_cfg))   # sizes and control units for the fresh agents: the run's for every set
     for name in args.sets:
         for seed in args.seeds:
             cfg, _ = parse_args(["--eval", args.run, *SWEEP_SETS[name], *shlex.split(args.extra),
