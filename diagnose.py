@@ -41,7 +41,7 @@ import torch
 
 import envs
 from bench import SWEEP_SETS, build, fake_replay
-from config import CHOICES, Config
+from config import Config
 from planner import make_planner, smc_log_weights
 from replay import Replay
 from world_model import gumbel_noise
@@ -234,8 +234,8 @@ def wmfit(args):
     for item in args.set:
         name, _, value = item.partition("=")
         field = {f.name: f for f in dataclasses.fields(Config)}.get(name)
-        if field is None or field.type not in (int, float, str) or (field.type is str and value not in CHOICES.get(name, ())):
-            raise SystemExit(f"--set {item!r}: expected NAME=NUMBER for a numeric field of Config, or NAME=CHOICE")
+        if field is None or field.type not in (int, float):
+            raise SystemExit(f"--set {item!r}: expected NAME=NUMBER for a numeric field of Config")
         overrides[name] = field.type(value)
     cfg, _, _, full = load_run(args.run)
     cfg = dataclasses.replace(cfg, **overrides)
@@ -712,7 +712,7 @@ def main(argv=None):
     p.add_argument("run", help="run directory with checkpoint.pt and config.json")
     p.add_argument("--updates", type=int, default=3000)
     p.add_argument("--every", type=int, default=1000, help="report every this many updates")
-    p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="config changes, e.g. wm_lr=1e-3 or frame_mean=running")
+    p.add_argument("--set", nargs="*", default=[], metavar="NAME=NUMBER", help="config changes, e.g. wm_lr=1e-3")
     p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("acfit", help="fresh actor-critics trained on a run's frozen world model and replay: learner or data?")
     p.add_argument("run", help="run directory with checkpoint.pt and config.json")

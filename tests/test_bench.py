@@ -107,8 +107,6 @@ def test_world_model_report_measures_what_it_names():
 def test_wmfit_refuses_a_bad_set(tmp_path):
     with pytest.raises(SystemExit, match="NAME=NUMBER"):
         diagnose.main(["wmfit", str(tmp_path), "--set", "no_such_flag=1"])
-    with pytest.raises(SystemExit, match="NAME=CHOICE"):          # a string field takes one of its choices only
-        diagnose.main(["wmfit", str(tmp_path), "--set", "frame_mean=sometimes"])
 
 
 def test_update_flop_count_sees_every_candidate():
