@@ -68,7 +68,6 @@ class Config:
     stoch_classes: int = field(default=8, metadata={"help": "K: classes per categorical group"})
     mlp_layers: int = field(default=1, metadata={"help": "hidden layers of the MLPs (encoder, decoder, heads, actor, critic)"})
     cnn_depth: int = field(default=16, metadata={"help": "channels of the first CNN stage (doubled per stage; obs=pixels)"})
-    frame_mean: str = field(default="half", metadata={"help": "what the CNN encoder subtracts from a [0, 1] frame: half (0.5, DreamerV3) | running (a running mean frame of the training batches; obs=pixels)"})
     # NOTE (not in the paper): the tiny preset's learning rates (1e-3 world model, 3e-4 actor and critic) and
     # gamma 0.99 depart from DreamerV3's (1e-4, 3e-5, 3e-5, 1 - 1/333), which were tuned for 10^4 and more
     # updates; a tiny 50K run makes about 5,900. With DreamerV3's the imagined returns (the critic's targets) were
@@ -176,7 +175,6 @@ CHOICES = {
     "div_cst_norm": ("mean", "sum"),
     "div_std": ("grad", "detach"),
     "candidate_action": ("keep", "resample"),
-    "frame_mean": ("half", "running"),
 }
 
 
@@ -192,7 +190,7 @@ PIXEL_SIZES = (16, 32, 64, 128)
 
 # what a run's networks are built for: --resume cannot change them
 RUN_SHAPE = ("task", "obs", "size", "units", "preference", "deter", "hidden", "stoch_groups", "stoch_classes",
-             "mlp_layers", "cnn_depth", "frame_mean")
+             "mlp_layers", "cnn_depth")
 
 
 def parse_bool(s: str) -> bool:
@@ -241,8 +239,6 @@ def validate(cfg: Config, check_task=None) -> None:
 
     for name, options in CHOICES.items():
         need(getattr(c, name) in options, f"--{name} must be one of {'|'.join(options)} (got {getattr(c, name)!r})")
-
-    need(c.frame_mean == "half" or c.obs == "pixels", f"--frame_mean {c.frame_mean} needs --obs pixels (got --obs {c.obs})")
 
     # Device: cpu, cuda or cuda:N, and CUDA must actually be there.
     if not re.fullmatch(r"cpu|cuda(:\d+)?", c.device):

@@ -173,10 +173,9 @@ class ConvEncoder(nn.Module):
         self.net = nn.Sequential(*mods)
         self.out_dim = cin * 4 * 4
 
-    def forward(self, obs, mean=0.5):                                  # [..., 3, size, size] uint8
-        """mean: what is subtracted from the [0, 1] frame, 0.5 or a mean frame [3, size, size]."""
+    def forward(self, obs):                                            # [..., 3, size, size] uint8
         lead = obs.shape[:-3]
-        x = obs.reshape(-1, *obs.shape[-3:]).float() / 255.0 - mean    # [N, 3, size, size], 0.5: in [-0.5, 0.5]
+        x = obs.reshape(-1, *obs.shape[-3:]).float() / 255.0 - 0.5     # [N, 3, size, size] in [-0.5, 0.5]
         return self.net(x).reshape(*lead, self.out_dim)                # [..., C * 4 * 4]
 
 
@@ -428,25 +427,12 @@ class WorldModel(nn.Module):
         self.reward = TwoHotHead(F_, cfg.hidden, cfg.mlp_layers)       # r(h_t, z_t)
         self.cont = mlp(F_, cfg.hidden, cfg.mlp_layers, 1)             # c(h_t, z_t), Bernoulli logit
         self.cfg = cfg
-        if self.pixels and cfg.frame_mean == "running":   # experiment (--frame_mean running, results/pixels.md)
-            self.register_buffer("frame_mean", torch.full(obs_shape, 0.5))
-            self.register_buffer("frame_batches", torch.zeros((), dtype=torch.long))
         # fused=True: one kernel for all parameters instead of a few per tensor (the same Adam; on CPU,
         # 0.45 ms against 1.4 ms per step for the tiny world model's 0.3M parameters)
         self.opt = torch.optim.Adam(self.parameters(), lr=cfg.wm_lr, eps=cfg.wm_eps, fused=True)
 
     def embed(self, obs):
-        if not self.pixels:
-            return self.encoder(symlog(obs))
-        return self.encoder(obs, self.frame_mean if self.cfg.frame_mean == "running" else 0.5)
-
-    @torch.no_grad()
-    def track_frame_mean(self, obs):
-        """--frame_mean running: frame_mean <- the mean over the training batches' frames so far, an EMA at rate
-        0.01 after the first 100 batches (the first batch sets it exactly)."""
-        self.frame_batches += 1
-        rate = max(1.0 / self.frame_batches.item(), 0.01)
-        self.frame_mean.lerp_(obs.float().div(255.0).flatten(0, -4).mean(0), rate)
+        return self.encoder(obs if self.pixels else symlog(obs))
 
     def cont_prob(self, feat):
         return torch.sigmoid(self.cont(feat).squeeze(-1))
@@ -526,8 +512,6 @@ class WorldModel(nn.Module):
 
     def update(self, batch):
         """One Adam step on Eq. 8 (lr --wm_lr, eps --wm_eps, global-norm clip --wm_clip; DreamerV3: 1e-4, 1e-8, 1000)."""
-        if self.pixels and self.cfg.frame_mean == "running":
-            self.track_frame_mean(batch["obs"])
         loss, post, metrics = self.loss(batch)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -135,7 +135,7 @@ def test_every_field_is_a_flag(tmp_path):
     """Give every Config field a non-default value on the command line; each must land in the Config."""
     strings = dict(task="walker_walk", obs="pixels", units="joint", device="cpu", logdir=str(tmp_path / "x"),
                    preference="off", prompt_sampler="gumbel_topk", prior_logits="right_hip_y=2", planner="mppi",
-                   div_cst_norm="sum", candidate_action="keep", div_std="grad", collect="planner", frame_mean="running")
+                   div_cst_norm="sum", candidate_action="keep", div_std="grad", collect="planner")
     argv, want = [], {}
     for f in dataclasses.fields(Config):
         if f.type is bool:
@@ -248,9 +248,6 @@ def test_validate_raises_value_error():
     with pytest.raises(ValueError, match="humanoid_wlak"):
         config.validate(Config(task="humanoid_wlak"), check_task=train.task_error)
     config.validate(Config(), check_task=train.task_error)  # the defaults are valid
-    with pytest.raises(ValueError, match="--frame_mean running needs --obs pixels"):
-        config.validate(Config(frame_mean="running"), check_task=train.task_error)
-    config.validate(Config(frame_mean="running", obs="pixels", size=32), check_task=train.task_error)
 
 
 def test_parse_prior_logits():

@@ -852,29 +852,6 @@ def test_world_model_pixels_at_every_size_the_cnn_takes(size):
             WorldModel((3, bad, bad), 2, cfg)
 
 
-def test_running_frame_mean_is_the_mean_of_the_training_frames_and_what_the_encoder_subtracts():
-    """--frame_mean running: the first update sets the mean frame to its batch's mean frame, the next ones
-    average the batches (then an EMA at 0.01 after 100), and the encoder sees frame / 255 - mean frame. The
-    default (half) keeps x / 255 - 0.5 and has no buffer, so a default model's state_dict is as it was."""
-    torch.manual_seed(0)
-    assert "frame_mean" not in WorldModel((3, 16, 16), 2, small_cfg(cnn_depth=4)).state_dict()
-    wm = WorldModel((3, 16, 16), 2, small_cfg(cnn_depth=4, frame_mean="running"))
-    b1, b2 = random_batch(2, 3, (3, 16, 16), 2, seed=1), random_batch(2, 3, (3, 16, 16), 2, seed=2)
-    frames = lambda b: b["obs"].float().div(255.0).reshape(-1, 3, 16, 16)
-    wm.update(b1)
-    assert torch.allclose(wm.frame_mean, frames(b1).mean(0), atol=1e-6)
-    wm.update(b2)
-    assert torch.allclose(wm.frame_mean, torch.cat([frames(b1), frames(b2)]).mean(0), atol=1e-6)
-    with torch.no_grad():
-        expected = wm.encoder.net(frames(b1) - wm.frame_mean).reshape(2, 3, -1)
-        assert torch.allclose(wm.embed(b1["obs"]), expected, atol=1e-6)
-    wm.frame_batches.fill_(200)
-    before = wm.frame_mean.clone()
-    wm.update(b1)
-    assert torch.allclose(wm.frame_mean, before + 0.01 * (frames(b1).mean(0) - before), atol=1e-6)
-    assert {"frame_mean", "frame_batches"} <= set(wm.state_dict())
-
-
 # =============================================================================================
 # 12. Determinism
 # =============================================================================================
