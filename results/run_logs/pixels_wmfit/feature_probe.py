@@ -7,8 +7,10 @@ Every `every` updates: the reward head's held-out MAE, and the held-out MAE of a
 fitted on 64 training windows of 64 steps) from the features feat = (h, z) to the reward, from h alone,
 from z alone, and from the encoder's embedding e_t alone. Every 10th episode held out, as in wmfit."""
 import argparse
-import time
+import dataclasses
 import torch
+import world_model
+from config import Config
 from diagnose import load_run, posterior_states
 from replay import Replay
 from world_model import WorldModel, categorical_kl
@@ -21,7 +23,6 @@ p.add_argument("--centre", choices=["none", "embed", "image"], default="none",
                help="embed: subtract the batch's mean embedding from e_t; image: subtract the batch's mean frame from the encoder's input")
 p.add_argument("--set", nargs="*", default=[], help="NAME=NUMBER config overrides")
 args = p.parse_args()
-import world_model
 _embed = world_model.WorldModel.embed
 if args.centre == "embed":
     world_model.WorldModel.embed = lambda self, obs: (lambda e: e - e.flatten(0, -2).mean(0).detach())(_embed(self, obs))
@@ -34,8 +35,6 @@ elif args.centre == "image":
     world_model.WorldModel.embed = _centred
 print("centre:", args.centre)
 cfg, _, _, full = load_run(args.run)
-import dataclasses
-from config import Config
 types = {f.name: f.type for f in dataclasses.fields(Config)}
 cfg = dataclasses.replace(cfg, **{k: types[k](v) for k, v in (s.split("=") for s in args.set)})
 print("overrides:", args.set or "none")
