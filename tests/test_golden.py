@@ -13,12 +13,16 @@ on the commit that each record names. Three things are checked, each to the bit:
     evaluations), every key but the timings.
 
 Bits are only defined for one set of CPU kernels, so golden.json holds one record per kernel set that
-torch picks (torch.backends.cpu.get_cpu_capability(): AVX2, AVX512, ...). A tolerance is no substitute:
-on AVX512 the first update differs from AVX2's in the 7th digit, and 800 frames of RL (actions, episodes,
-evaluations) carry that to 6% in a return. (MKL picks its matrix kernels by the processor too, so
-ATEN_CPU_CAPABILITY=avx2 on an AVX512 machine does not give AVX2's bits.) On a machine whose kernel set
-has no record the tests skip and say so. To add one, record in a worktree of the commit that the other
-records name, as they were recorded:
+torch picks (torch.backends.cpu.get_cpu_capability(): AVX2, AVX512, ...) and per CPU vendor. A tolerance
+is no substitute: on AVX512 the first update differs from AVX2's in the 7th digit, and 800 frames of RL
+(actions, episodes, evaluations) carry that to 6% in a return. MKL picks its matrix kernels by the
+processor too: ATEN_CPU_CAPABILITY=avx2 on an AVX512 machine does not give AVX2's bits, and an AMD EPYC
+with AVX512 differs from the AVX512 record made on another machine in the 7th digit of the first update, at
+the commit that record names.
+So a record's key is "KERNELS VENDOR" (e.g. "AVX512 AuthenticAMD"); the records made before vendors were
+told apart carry the kernel set alone and serve any vendor that has no record of its own. On a machine
+with no record for its kernel set the tests skip and say so. To add one, record in a worktree of the
+commit that the other records name, as they were recorded:
 
     git worktree add /tmp/golden <commit> && cp tests/test_golden.py /tmp/golden/tests/
     cd /tmp/golden && python tests/test_golden.py    # adds this machine's record to its tests/golden.json
@@ -27,6 +31,7 @@ then copy that record into this golden.json. Re-record every kernel set only on 
 meant to move the numbers, and say so in the commit.
 """
 import json
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -136,13 +141,25 @@ def assert_same(got, want, where="golden"):
         assert got == want, f"{where}: {got!r} != {want!r} (recorded)"
 
 
+def machine():
+    """This machine's record key: torch's CPU kernel set and the CPU's vendor, e.g. "AVX512 AuthenticAMD"."""
+    kernels, vendor = torch.backends.cpu.get_cpu_capability(), platform.processor() or "unknown"
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():    # Linux: platform.processor() is often empty there
+        vendor = next((line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+                       if line.startswith("vendor_id")), vendor)
+    return f"{kernels} {vendor}"
+
+
 def golden():
-    """This machine's kernel set's record; the test skips where there is none."""
-    records, kernels = json.loads(GOLDEN.read_text()), torch.backends.cpu.get_cpu_capability()
-    if kernels not in records:
-        pytest.skip(f"golden.json has no record for torch's {kernels} kernels (it has {', '.join(records)}); "
+    """This machine's record: its kernel set and vendor's, else its kernel set's (recorded before vendors
+    were told apart); the test skips where there is neither."""
+    records, key = json.loads(GOLDEN.read_text()), machine()
+    kernels = key.split()[0]
+    if key not in records and kernels not in records:
+        pytest.skip(f"golden.json has no record for {key} (it has {', '.join(records)}); "
                     f"the module docstring says how to add one")
-    return records[kernels]
+    return records.get(key, records.get(kernels))
 
 
 def test_two_focus_updates_at_the_tiny_defaults_are_unchanged():
@@ -164,8 +181,8 @@ if __name__ == "__main__":
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
         data = record(tmp)
-    kernels = torch.backends.cpu.get_cpu_capability()
+    key = machine()
     records = json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {}
-    records[kernels] = data
+    records[key] = data
     GOLDEN.write_text(json.dumps(records, indent=1) + "\n")
-    print(f"wrote the {kernels} record of {GOLDEN}: commit {data['commit']}, {len(data['run'])} run rows")
+    print(f"wrote the {key} record of {GOLDEN}: commit {data['commit']}, {len(data['run'])} run rows")
