@@ -35,7 +35,7 @@ import torch
 import envs
 from focus import Focus
 from planner import make_planner
-from config import PRESETS, Config
+from config import PRESETS, Config, load_config
 from replay import Replay
 from train import eval_seeds, update
 from world_model import WorldModel
@@ -771,8 +771,8 @@ def bench_rung(args):
                 "), FastTD3-FOCUS / FastTD3 at or above 0.95")
     elif args.obs == "pixels":
         folder, targets, bold_variants = Path(args.logs, "rung_pixels"), PIXEL_TARGETS.get(args.rung, {}), ("focus", "flat")
-        bold = ("FOCUS and flat at or above the targets (" +
-                ", ".join(f"{t} {x}" for t, x in targets.items()) + "), FOCUS / flat at or above 0.95")
+        bold = ("FOCUS and flat at or above the targets (" + ", ".join(f"{t} {x}" for t, x in targets.items()) +
+                "), " if targets else "") + "FOCUS / flat at or above 0.95"
     else:
         folder, targets, bold_variants = Path(args.logs, "rung"), published.get("DreamerV3", {}), ("flat",)
         bold = "flat at or above DreamerV3's published return, FOCUS / flat at or above 0.95"
@@ -819,8 +819,30 @@ def bench_rung(args):
         row += [f"about {scores[task]}" if task in scores else "not quoted" for scores in published.values()]
         row.append(" / ".join(minutes))
         table.append("| " + " | ".join(row) + " |")
+    made_with = [] if args.fasttd3 else sorted({flags for task in args.tasks for v in ("focus", "flat")
+                                                for flags in run_flags(folder, task, v)})
+    if made_with and made_with != [""]:
+        table += ["", "Made with the defaults and: " + "; ".join(f or "nothing else" for f in made_with) +
+                  " (the flags in the runs' config.json that differ from the defaults)."]
     print("\n".join(table))
     print(json.dumps(out))
+
+
+# A rung run's own flags (which task, seed, variant, budget, where) are its file name: not part of "made with".
+PER_RUN = {"task", "seed", "preference", "n_c", "steps", "logdir", "device", "obs", "compile", "checkpoint_every_s"}
+
+
+def run_flags(folder, task, variant):
+    """The flags, beyond train.py's defaults, of each TASK-VARIANT-sS run in `folder` that has a config.json beside its
+    metrics: e.g. "--size 32 --cnn_depth 8" for the pixel trials. Runs of one table may differ here, so a
+    table that mixes settings says so."""
+    from pathlib import Path
+    default = dataclasses.asdict(Config())
+    out = set()
+    for f in sorted(Path(folder).glob(f"{task}-{variant}-s*.config.json")):
+        cfg = dataclasses.asdict(load_config(f))
+        out.add(" ".join(f"--{k} {cfg[k]}" for k in sorted(cfg) if k not in PER_RUN and cfg[k] != default[k]))
+    return out
 
 
 def run_parallel(cmds, jobs):

@@ -183,7 +183,7 @@ CHOICES = {
 REMOVED = {"shared_noise": False, "div_cst_prompt_grad": "both", "prompt_input_init": "torch",
            "div_cst_indicator": "st", "div_cst_gate_by": "spread", "repval_scale": 0.0, "actor_baseline": False,
            "smc_temp": 1.0, "smc_retnorm": False, "smc_shared_noise": False, "smc_resample": False,
-           "action_clip_grad": "straight_through"}
+           "action_clip_grad": "straight_through", "frame_mean": "half"}
 
 # image sides the CNNs take (world_model.cnn_stages): halved stage by stage down to 4 x 4
 PIXEL_SIZES = (16, 32, 64, 128)
