@@ -29,6 +29,7 @@ import math
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -226,7 +227,6 @@ def bench_render(args):
     at 64x64 (upscaled 4x, nearest) in --images. Then the pixel observation (envs.supersampled) per size, with an image
     of it and of the plain render at each size."""
     import cv2
-    from pathlib import Path
     out, images = {}, Path(args.images)
     images.mkdir(parents=True, exist_ok=True)
     print(f"{args.task}: ms per frame (median of {args.frames}), torch threads {torch.get_num_threads()}")
@@ -370,12 +370,10 @@ LEARN_DEFAULTS = {"eval_every": 10_000, "eval_episodes": 3}
 
 
 def run_dir(args, task, variant, seed):
-    from pathlib import Path
     return Path(args.runs) / f"{task}-{variant}-s{seed}"
 
 
 def bench_learn(args):
-    from pathlib import Path
     from train import read_metrics
     import plots
     cmds = []
@@ -615,7 +613,6 @@ def final_returns(logs, task, name, steps=50_000):
     Runs that did not reach `steps` are left out; a seed logged in both folders is an error.
     """
     import re
-    from pathlib import Path
     from train import read_metrics
     name, _, acting = name.partition(":")
     out, seen = {}, set()
@@ -745,7 +742,6 @@ def rung_cells(folder, task, variant, steps):
     MIN_EVAL_EPISODES episodes, with the run's wall-clock minutes up to the end of that evaluation and whether it
     ran alone (more than one torch thread in its log; runs side by side have one each, older logs no entry)."""
     import re
-    from pathlib import Path
     from train import read_metrics
     out = {}
     for f in sorted(Path(folder).glob(f"{task}-{variant}-s*.metrics.jsonl")):
@@ -759,7 +755,6 @@ def rung_cells(folder, task, variant, steps):
 def bench_rung(args):
     """`bench.py targets --rung N [--obs pixels | --fasttd3]`: the rung-N table of FOCUS and flat (or of
     FastTD3-FOCUS and FastTD3), with the random policy and the published returns."""
-    from pathlib import Path
     random_file = Path(args.logs, "rung", "random.json")   # `bench.py random --tasks ... --episodes 10` > it
     random = json.loads(random_file.read_text().splitlines()[-1]) if random_file.exists() else {}
     published = PUBLISHED[args.obs].get(args.rung, {})
@@ -836,7 +831,6 @@ def run_flags(folder, task, variant):
     """The flags, beyond train.py's defaults, of each TASK-VARIANT-sS run in `folder` that has a config.json beside its
     metrics: e.g. "--size 32 --cnn_depth 8" for the pixel trials. Runs of one table may differ here, so a
     table that mixes settings says so."""
-    from pathlib import Path
     default = dataclasses.asdict(Config())
     out = set()
     for f in sorted(Path(folder).glob(f"{task}-{variant}-s*.config.json")):
@@ -850,7 +844,6 @@ def run_parallel(cmds, jobs):
     (two multi-threaded torch processes on two cores slow each other down many times over)."""
     import os
     import subprocess
-    from pathlib import Path
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1"} if jobs > 1 else {}))
     running = []
     for cmd, log in cmds:
@@ -879,7 +872,6 @@ def mean_std(xs):
 
 def bench_sweep(args):
     import subprocess
-    from pathlib import Path
     from train import read_metrics
     runs = Path(args.runs)
     runs.mkdir(parents=True, exist_ok=True)

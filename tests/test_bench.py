@@ -608,7 +608,6 @@ def test_targets_rung_table_says_which_flags_beyond_the_defaults_made_its_runs(t
     """bench.py targets --rung N: the flags in the runs' config.json that differ from the defaults (the pixel
     trials' --size 32 --cnn_depth 8), leaving out what the file name says (task, seed, variant); a removed
     experiment flag at the value whose code stayed is not a difference; no line when every run is at the defaults."""
-    import dataclasses
     logs = tmp_path / "logs"
     for variant, seed in (("focus", 0), ("flat", 1)):
         rung_log(logs, "walker_stand", variant, seed, {50_000: (400.0, 3000.0)}, folder="rung_pixels")
