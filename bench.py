@@ -1,7 +1,7 @@
 """Benchmarks that print their figures. Never run by the test suite.
 
     python bench.py planning      # latency per planning call: smc, cem, mppi, policy; horizons 1..16 (Fig. 12)
-    python bench.py throughput    # ms (and GFLOP) per world-model / actor-critic update, tiny and paper sizes; env frames/s
+    python bench.py throughput    # ms (and GFLOP) per world-model / actor-critic update, each preset; env frames/s
     python bench.py learn --tasks cartpole_balance --variants focus dreamer --seeds 0 1 2 --steps 50000
                                   # runs train.py for every (task, variant, seed), then tabulates and plots
     python bench.py sweep --sets defaults flat --tasks walker_stand --seeds 0 1 2 --steps 50000
@@ -167,7 +167,7 @@ def bench_throughput(args):
     out = {"compile": args.compile}
     bench_fixed(args, out)
     print(f"device {args.device}, torch threads {torch.get_num_threads()}")
-    print(f"{'size':>6} {'obs':>7} {'B x T':>7} {'starts':>7} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'updates/s':>10}")
+    print(f"{'preset':>11} {'obs':>7} {'B x T':>7} {'starts':>7} {'N_c':>4} {'ms wm':>8} {'ms ac':>8} {'updates/s':>10}")
     for name in args.sizes:
         cfg = Config(**{**PRESETS[name], "device": args.device, "compile": args.compile})
         obs_shape = (3, cfg.size, cfg.size) if cfg.obs == "pixels" else (67,)
@@ -175,12 +175,12 @@ def bench_throughput(args):
         wm, agent = build(cfg, obs_shape, 21, args.device)
         replay = fake_replay(obs_shape, 21)
         gens = {"cpu": torch.Generator().manual_seed(0), "model": torch.Generator(device=args.device).manual_seed(0)}
-        calls = args.updates if name == "tiny" else max(2, args.updates // 10)
+        calls = args.updates if name != "paper" else max(2, args.updates // 10)
         ms = [update(cfg, wm, agent, replay, gens, torch.device(args.device)) for _ in range(calls + 1)][1:]
         wm_ms = statistics.median(m["ms_wm_update"] for m in ms)
         ac_ms = statistics.median(m["ms_ac_update"] for m in ms)
         starts = cfg.imag_starts or cfg.batch_size * cfg.batch_length
-        print(f"{name:>6} {cfg.obs:>7} {cfg.batch_size:>3}x{cfg.batch_length:<3} {starts:>7} {cfg.n_c:>4} "
+        print(f"{name:>11} {cfg.obs:>7} {cfg.batch_size:>3}x{cfg.batch_length:<3} {starts:>7} {cfg.n_c:>4} "
               f"{wm_ms:8.1f} {ac_ms:8.1f} {1000 / (wm_ms + ac_ms):10.2f}")
         out[f"{name}_ms_wm_update"], out[f"{name}_ms_ac_update"] = round(wm_ms, 2), round(ac_ms, 2)
 
@@ -814,11 +814,12 @@ def bench_rung(args):
         row += [f"about {scores[task]}" if task in scores else "not quoted" for scores in published.values()]
         row.append(" / ".join(minutes))
         table.append("| " + " | ".join(row) + " |")
+    preset = "tiny_pixels" if args.obs == "pixels" else "tiny"
     made_with = [] if args.fasttd3 else sorted({flags for task in args.tasks for v in ("focus", "flat")
-                                                for flags in run_flags(folder, task, v)})
+                                                for flags in run_flags(folder, task, v, preset)})
     if made_with and made_with != [""]:
-        table += ["", "Made with the defaults and: " + "; ".join(f or "nothing else" for f in made_with) +
-                  " (the flags in the runs' config.json that differ from the defaults)."]
+        table += ["", f"Made with `--config {preset}` and: " + "; ".join(f or "nothing else" for f in made_with) +
+                  " (the flags in the runs' config.json that differ from the preset)."]
     print("\n".join(table))
     print(json.dumps(out))
 
@@ -827,11 +828,11 @@ def bench_rung(args):
 PER_RUN = {"task", "seed", "preference", "n_c", "steps", "logdir", "device", "obs", "compile", "checkpoint_every_s"}
 
 
-def run_flags(folder, task, variant):
-    """The flags, beyond train.py's defaults, of each TASK-VARIANT-sS run in `folder` that has a config.json beside its
-    metrics: e.g. "--size 32 --cnn_depth 8" for the pixel trials. Runs of one table may differ here, so a
-    table that mixes settings says so."""
-    default = dataclasses.asdict(Config())
+def run_flags(folder, task, variant, preset="tiny"):
+    """The flags, beyond the preset's, of each TASK-VARIANT-sS run in `folder` that has a config.json beside its
+    metrics: e.g. "--size 32 --train_ratio 64.0" for a 32 x 32 pixel trial against tiny_pixels. Runs of one table
+    may differ here, so a table that mixes settings says so."""
+    default = dataclasses.asdict(Config(**PRESETS[preset]))
     out = set()
     for f in sorted(Path(folder).glob(f"{task}-{variant}-s*.config.json")):
         cfg = dataclasses.asdict(load_config(f))
@@ -949,7 +950,7 @@ def main(argv=None):
     p.add_argument("--device", default="cpu")
     p = sub.add_parser("throughput", help="ms per update, env frames per second")
     p.add_argument("--updates", type=int, default=20)
-    p.add_argument("--sizes", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
+    p.add_argument("--sizes", nargs="+", default=["tiny", "tiny_pixels", "paper"], choices=sorted(PRESETS))
     p.add_argument("--device", default="cpu")
     p.add_argument("--compile", action="store_true", help="with --compile (torch.compile of the world-model loss)")
     p = sub.add_parser("render", help="ms per rendered frame for each image size and scene option")

@@ -1,7 +1,8 @@
 """The run's configuration: one dataclass whose every field is a CLI flag, the presets, and validation.
 
     Config        every hyperparameter and budget of a run, with one line of help each
-    PRESETS       `tiny` (two CPU cores, minutes; the dataclass defaults) and `paper` (DreamerV3 sizes, GPU)
+    PRESETS       `tiny` (two CPU cores, minutes; the dataclass defaults), `tiny_pixels` (the same from 64 x 64
+                  images, an hour per 100K frames) and `paper` (DreamerV3 sizes, GPU)
     parse_args    command line -> Config (preset < flags; --resume/--eval DIR read DIR/config.json)
     validate      every problem of a Config at once, before anything is created
     save_config / load_config   config.json
@@ -139,6 +140,12 @@ class Config:
 # Presets are overrides of the dataclass defaults above.
 PRESETS = {
     "tiny": {},
+    # `tiny_pixels`: the tiny preset from 64 x 64 RGB frames, 100K frames in about an hour on two cores.
+    # NOTE (not in the paper): a CNN of depth 8 (DreamerV3 32) and train_ratio 32, half the proprio one. At 32 x 32
+    # cartpole's pole is a pixel wide and the model's prior lost it within 5 imagined steps; at 64 x 64 it follows it
+    # for 15-20, and the return rose where 32 x 32 stayed at random. At 64 x 64 and train_ratio 64 a 100K run would
+    # spend 1.6 h in world-model updates on two cores; depth 16 would double each update (results/pixels.md).
+    "tiny_pixels": dict(obs="pixels", size=64, cnn_depth=8, train_ratio=32.0, steps=100_000),
     # `paper`: the letter of the paper wherever it has one, DreamerV3's values where it defers to DreamerV3
     # ("small"-ish DMC sizes: deter 512, hidden 512, 32x32 latents, 2-layer MLPs, CNN depth 32), and the paper's
     # budget on Humanoid (8M frames from pixels, 10 eval episodes). tests/test_config.py checks these fields.

@@ -604,10 +604,11 @@ def test_targets_rung_table_of_fasttd3_reads_fasttd3_rung_with_its_labels_target
         bench.main(["targets", "--logs", str(logs), "--fasttd3"])
 
 
-def test_targets_rung_table_says_which_flags_beyond_the_defaults_made_its_runs(tmp_path, capsys):
-    """bench.py targets --rung N: the flags in the runs' config.json that differ from the defaults (the pixel
-    trials' --size 32 --cnn_depth 8), leaving out what the file name says (task, seed, variant); a removed
-    experiment flag at the value whose code stayed is not a difference; no line when every run is at the defaults."""
+def test_targets_rung_table_says_which_flags_beyond_the_preset_made_its_runs(tmp_path, capsys):
+    """bench.py targets --rung N: the flags in the runs' config.json that differ from the preset (tiny_pixels from
+    pixels: a 32 x 32 trial's --size 32 --train_ratio 64.0), leaving out what the file name says (task, seed,
+    variant); a removed experiment flag at the value whose code stayed is not a difference; no line when every
+    run is at the preset."""
     logs = tmp_path / "logs"
     for variant, seed in (("focus", 0), ("flat", 1)):
         rung_log(logs, "walker_stand", variant, seed, {50_000: (400.0, 3000.0)}, folder="rung_pixels")
@@ -618,8 +619,8 @@ def test_targets_rung_table_says_which_flags_beyond_the_defaults_made_its_runs(t
     bench.main(["targets", "--logs", str(logs), "--rung", "50000", "--obs", "pixels"])
     lines = capsys.readouterr().out.strip().splitlines()
     assert [line for line in lines if line.startswith("Made with")] == [
-        "Made with the defaults and: --cnn_depth 8 --size 32 (the flags in the runs' config.json that differ "
-        "from the defaults)."]
+        "Made with `--config tiny_pixels` and: --size 32 --train_ratio 64.0 (the flags in the runs' config.json "
+        "that differ from the preset)."]
     rung_log(logs, "walker_stand", "focus", 0, {50_000: (400.0, 3000.0)})               # no config.json
     bench.main(["targets", "--logs", str(logs), "--rung", "50000"])
     assert not any(line.startswith("Made with") for line in capsys.readouterr().out.splitlines())

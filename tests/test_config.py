@@ -69,6 +69,17 @@ def test_paper_preset():
     assert cfg.n_c == Config().n_c  # fields the preset does not name keep the defaults
 
 
+def test_tiny_pixels_preset_is_the_tiny_preset_from_64_x_64_frames():
+    """--config tiny_pixels: the tiny preset with 64 x 64 pixels, CNN depth 8 and half the train ratio, for 100K
+    frames (the NOTE at PRESETS); every other field is the tiny preset's, and a flag still overrides it."""
+    cfg, _ = parse_args(["--config", "tiny_pixels"])
+    assert (cfg.obs, cfg.size, cfg.cnn_depth, cfg.train_ratio, cfg.steps) == ("pixels", 64, 8, 32.0, 100_000)
+    changed = {f.name for f in dataclasses.fields(Config) if getattr(cfg, f.name) != getattr(Config(), f.name)}
+    assert changed == {"obs", "cnn_depth", "train_ratio", "steps", "logdir"}   # size: 64 is the default
+    cfg, _ = parse_args(["--config", "tiny_pixels", "--size", "32", "--logdir", "x"])
+    assert (cfg.size, cfg.obs) == (32, "pixels")
+
+
 def test_paper_preset_is_the_letter_of_the_paper_and_dreamerv3():
     """Every field of the paper preset that the paper (or DreamerV3, where the paper defers to it) gives a
     value for has that value."""
