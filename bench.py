@@ -11,6 +11,7 @@
                                   # FOCUS and flat on 10-episode evaluations at 100K (or 50K) frames, FOCUS / flat
     python bench.py targets --rung 100000 --obs pixels
                                   # the same from pixels (results/run_logs/rung_pixels/, runs with --obs pixels)
+    python bench.py frontier      # pixel runs: return against wall-clock minutes per setting (pixels_frontier_*.png)
     python bench.py targets       # the 50K table of the sweep sets (3-episode finals), the defaults' cells
     python bench.py random --tasks cartpole_balance humanoid_stand
                                   # return of uniform random actions on the evaluation seeds (a baseline)
@@ -38,7 +39,7 @@ from focus import Focus
 from planner import make_planner
 from config import PRESETS, Config, load_config
 from replay import Replay
-from train import eval_seeds, update
+from train import eval_seeds, read_metrics, update
 from world_model import WorldModel
 
 
@@ -374,7 +375,6 @@ def run_dir(args, task, variant, seed):
 
 
 def bench_learn(args):
-    from train import read_metrics
     import plots
     cmds = []
     for task in args.tasks:
@@ -613,7 +613,6 @@ def final_returns(logs, task, name, steps=50_000):
     Runs that did not reach `steps` are left out; a seed logged in both folders is an error.
     """
     import re
-    from train import read_metrics
     name, _, acting = name.partition(":")
     out, seen = {}, set()
     files = [f for sub in ("sweep", "alone") for f in Path(logs, sub).glob(f"{task}-{name}-50k-s*.metrics.jsonl")]
@@ -742,7 +741,6 @@ def rung_cells(folder, task, variant, steps):
     MIN_EVAL_EPISODES episodes, with the run's wall-clock minutes up to the end of that evaluation and whether it
     ran alone (more than one torch thread in its log; runs side by side have one each, older logs no entry)."""
     import re
-    from train import read_metrics
     out = {}
     for f in sorted(Path(folder).glob(f"{task}-{variant}-s*.metrics.jsonl")):
         seed = int(re.search(r"-s(\d+)\.metrics", f.name).group(1))
@@ -840,6 +838,57 @@ def run_flags(folder, task, variant, preset="tiny"):
     return out
 
 
+# ----------------------------------------------------------------------------------------------
+# frontier: return against wall-clock minutes, one curve per setting (issue 52's choice of the pixel preset)
+# ----------------------------------------------------------------------------------------------
+
+def frontier_points(folders, task):
+    """{(setting, seed): [(minutes, frames, return), ...]} of every pixel run of `task` in `folders` (NAME.metrics.jsonl
+    with NAME.config.json beside it), from its evaluations on at least MIN_EVAL_EPISODES episodes. A setting is the
+    variant, image side, CNN depth and train ratio; a run whose config no longer loads (a removed experiment flag at
+    a value whose code is gone) is left out, and so is a second copy of a (setting, seed)."""
+    out = {}
+    for folder in folders:
+        for f in sorted(Path(folder).glob(f"{task}-*.config.json")):
+            try:
+                cfg = load_config(f)
+            except ValueError:
+                continue
+            if cfg.obs != "pixels":
+                continue
+            variant = "FOCUS" if cfg.preference == "on" else "flat"
+            key = (f"{variant} {cfg.size}px d{cfg.cnn_depth} tr{cfg.train_ratio:g}", cfg.seed)
+            rows = read_metrics(f.with_name(f.name.replace(".config.json", ".metrics.jsonl")))
+            points = [(r["wall_s"] / 60, r["env_steps"], r["eval_return_mean"]) for r in rows
+                      if len(r.get("eval_returns", ())) >= MIN_EVAL_EPISODES]
+            if points and key not in out:
+                out[key] = points
+    return dict(sorted(out.items()))
+
+
+def bench_frontier(args):
+    """`bench.py frontier`: every evaluation of the pixel runs as (minutes, return), a table and one plot per task."""
+    import plots
+    out = {}
+    for task in args.tasks:
+        runs = frontier_points(args.logs, task)
+        if not runs:
+            continue
+        print(f"\n{task}: evaluation return (10 episodes) against wall-clock minutes up to it; the runs went beside "
+              "others, so the minutes are a busy machine's\n")
+        print("| setting | seed | " + " | ".join(f"{k}K frames" for k in (25, 50, 75, 100)) + " |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for (setting, seed), points in runs.items():
+            at = {frames: f"{ret:.1f} ({minutes:.0f} min)" for minutes, frames, ret in points}
+            print(f"| {setting} | {seed} | " + " | ".join(at.get(k * 1000, "-") for k in (25, 50, 75, 100)) + " |")
+            out[f"{task}/{setting}/s{seed}"] = [[round(m, 1), f, round(r, 1)] for m, f, r in points]
+        series = {f"{setting} s{seed}": ([m for m, _, _ in p], [r for _, _, r in p]) for (setting, seed), p in runs.items()}
+        path = Path(args.out) / f"pixels_frontier_{task}.png"
+        plots.line_plot(series, f"{task} from pixels: return against minutes", "wall-clock minutes", "return", path)
+        print(f"\nwrote {path}")
+    print(json.dumps(out))
+
+
 def run_parallel(cmds, jobs):
     """Run shell-free commands, `jobs` at a time, each with one torch thread when jobs > 1
     (two multi-threaded torch processes on two cores slow each other down many times over)."""
@@ -873,7 +922,6 @@ def mean_std(xs):
 
 def bench_sweep(args):
     import subprocess
-    from train import read_metrics
     runs = Path(args.runs)
     runs.mkdir(parents=True, exist_ok=True)
     cmds = []
@@ -997,6 +1045,10 @@ def main(argv=None):
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="only these seeds (default: every seed logged)")
     p.add_argument("--fasttd3", action="store_true", help="with --rung: fasttd3.py's runs (fasttd3_rung/): "
                    "FastTD3-FOCUS and FastTD3 at N env frames")
+    p = sub.add_parser("frontier", help="pixel runs: evaluation return against wall-clock minutes, per setting")
+    p.add_argument("--logs", nargs="+", default=["results/run_logs/pixels_trial", "results/run_logs/rung_pixels"])
+    p.add_argument("--tasks", nargs="+", default=list(RUNG_TASKS["pixels"]))
+    p.add_argument("--out", default="results", help="where pixels_frontier_TASK.png goes")
     p = sub.add_parser("random", help="random-policy returns on the evaluation seed")
     p.add_argument("--tasks", nargs="+", default=["cartpole_balance"])
     p.add_argument("--episodes", type=int, default=5)
@@ -1008,7 +1060,7 @@ def main(argv=None):
         args.tasks = list(FASTTD3_TASKS if args.fasttd3 else RUNG_TASKS[args.obs] if args.rung else TARGET_TASKS)
     {"planning": bench_planning, "throughput": bench_throughput, "learn": bench_learn,
      "random": bench_random, "sweep": bench_sweep, "targets": bench_targets,
-     "fasttd3": bench_fasttd3, "render": bench_render}[args.command](args)
+     "fasttd3": bench_fasttd3, "render": bench_render, "frontier": bench_frontier}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -624,3 +624,29 @@ def test_targets_rung_table_says_which_flags_beyond_the_preset_made_its_runs(tmp
     rung_log(logs, "walker_stand", "focus", 0, {50_000: (400.0, 3000.0)})               # no config.json
     bench.main(["targets", "--logs", str(logs), "--rung", "50000"])
     assert not any(line.startswith("Made with") for line in capsys.readouterr().out.splitlines())
+
+
+def test_frontier_reads_each_pixel_runs_evaluations_as_minutes_and_return_per_setting(tmp_path, capsys):
+    """bench.py frontier: every pixel run with a config.json beside its metrics, named by variant, image side, CNN
+    depth and train ratio; its evaluations on >= 10 episodes as (minutes, frames, return); a state run, a run
+    without a config and a second copy of a (setting, seed) in another folder are left out; one plot per task."""
+    logs = tmp_path / "logs"
+    runs = {"trial/cartpole_balance-a": dict(size=32, train_ratio=64.0), "trial/cartpole_balance-b": dict(obs="state"),
+            "rung/cartpole_balance-focus-s0": {},                       # the preset
+            "rung/cartpole_balance-c": dict(size=32, train_ratio=64.0)}  # the first run again
+    for i, (name, changes) in enumerate(runs.items()):
+        folder, stem = name.split("/")
+        rung_log(logs, "x", "y", 0, {25_000: (400.0 + i, 600.0), 50_000: (500.0 + i, 1500.0)}, folder=folder)
+        (logs / folder / "x-y-s0.metrics.jsonl").rename(logs / folder / f"{stem}.metrics.jsonl")
+        cfg = config.Config(**{**config.PRESETS["tiny_pixels"], "task": "cartpole_balance", **changes})
+        (logs / folder / f"{stem}.config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    rung_log(logs, "cartpole_balance", "flat", 0, {25_000: (300.0, 600.0)}, folder="trial")       # no config.json
+    rung_log(logs, "cartpole_balance", "d", 0, {25_000: (300.0, 600.0)}, episodes=3, folder="rung")  # 3 episodes
+    (logs / "rung" / "cartpole_balance-d-s0.config.json").write_text(json.dumps(dataclasses.asdict(
+        config.Config(**config.PRESETS["tiny_pixels"], task="cartpole_balance", preference="off", n_c=1))))
+    bench.main(["frontier", "--logs", str(logs / "trial"), str(logs / "rung"), "--out", str(tmp_path)])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary == {"cartpole_balance/FOCUS 32px d8 tr64/s0": [[10.0, 25_000, 400.0], [25.0, 50_000, 500.0]],
+                       "cartpole_balance/FOCUS 64px d8 tr32/s0": [[10.0, 25_000, 402.0], [25.0, 50_000, 502.0]]}
+    assert (tmp_path / "pixels_frontier_cartpole_balance.png").is_file()
+    assert not (tmp_path / "pixels_frontier_walker_stand.png").exists()
