@@ -10,7 +10,7 @@
                                   # the rung table from the committed run logs (results/run_logs/rung/):
                                   # FOCUS and flat on 10-episode evaluations at 100K (or 50K) frames, FOCUS / flat
     python bench.py targets --rung 100000 --obs pixels
-                                  # the same from pixels (results/run_logs/rung_pixels/, runs with --obs pixels)
+                                  # the same from pixels (results/run_logs/rung_pixels/, runs with --config tiny_pixels)
     python bench.py frontier      # pixel runs: return against wall-clock minutes per setting (pixels_frontier_*.png)
     python bench.py targets       # the 50K table of the sweep sets (3-episode finals), the defaults' cells
     python bench.py random --tasks cartpole_balance humanoid_stand
@@ -709,7 +709,7 @@ def bench_targets(args):
 # The rungs: FOCUS and its flat variant at the tiny defaults, on 10-episode evaluations, from the run logs in
 # results/run_logs/rung/ (TASK-focus-sSEED.* and TASK-flat-sSEED.*, made by `python train.py --task TASK --steps
 # 100000 --seed SEED [--preference off]`), or from pixels in rung_pixels/ (the same names, made with
-# --obs pixels). A run's evaluation at N frames is its rung-N cell: a 100K run's evaluation at 50K is the
+# --config tiny_pixels). A run's evaluation at N frames is its rung-N cell: a 100K run's evaluation at 50K is the
 # 50K run of the same seed (evaluations draw nothing from what training draws).
 RUNG_TASKS = {"state": ("walker_stand", "cartpole_balance", "reacher_easy", "ball_in_cup_catch", "cheetah_run",
                         "finger_spin"),
