@@ -140,11 +140,12 @@ class Config:
 # Presets are overrides of the dataclass defaults above.
 PRESETS = {
     "tiny": {},
-    # `tiny_pixels`: the tiny preset from 64 x 64 RGB frames, 100K frames in about an hour on two cores.
+    # `tiny_pixels`: the tiny preset from the paper's 64 x 64 RGB frames, 100K frames in 70-95 minutes on two cores.
     # NOTE (not in the paper): a CNN of depth 8 (DreamerV3 32) and train_ratio 32, half the proprio one. At 32 x 32
     # cartpole's pole is a pixel wide and the model's prior lost it within 5 imagined steps; at 64 x 64 it follows it
-    # for 15-20, and the return rose where 32 x 32 stayed at random. At 64 x 64 and train_ratio 64 a 100K run would
-    # spend 1.6 h in world-model updates on two cores; depth 16 would double each update (results/pixels.md).
+    # for 15-20. The pixel model learns per update, not per frame (the same return after ~6,000 updates at either
+    # train ratio), so the ratio is what the minutes allow: at 64 a 100K run would spend over 2 h in updates, and
+    # depth 16 would double each one (results/pixels.md).
     "tiny_pixels": dict(obs="pixels", size=64, cnn_depth=8, train_ratio=32.0, steps=100_000),
     # `paper`: the letter of the paper wherever it has one, DreamerV3's values where it defers to DreamerV3
     # ("small"-ish DMC sizes: deter 512, hidden 512, 32x32 latents, 2-layer MLPs, CNN depth 32), and the paper's
