@@ -874,8 +874,8 @@ def bench_frontier(args):
         runs = frontier_points(args.logs, task)
         if not runs:
             continue
-        print(f"\n{task}: evaluation return (10 episodes) against wall-clock minutes up to it; the runs went beside "
-              "others, so the minutes are a busy machine's\n")
+        print(f"\n{task}: evaluation return (on at least {MIN_EVAL_EPISODES} episodes) and the wall-clock minutes up to "
+              "it, as each run logged them (alone or beside other runs: a run's minutes are its machine's load too)\n")
         print("| setting | seed | " + " | ".join(f"{k}K frames" for k in (25, 50, 75, 100)) + " |")
         print("| --- | --- | --- | --- | --- | --- |")
         for (setting, seed), points in runs.items():

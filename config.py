@@ -2,7 +2,7 @@
 
     Config        every hyperparameter and budget of a run, with one line of help each
     PRESETS       `tiny` (two CPU cores, minutes; the dataclass defaults), `tiny_pixels` (the same from 64 x 64
-                  images, an hour per 100K frames) and `paper` (DreamerV3 sizes, GPU)
+                  images, 70-95 minutes per 100K frames) and `paper` (DreamerV3 sizes, GPU)
     parse_args    command line -> Config (preset < flags; --resume/--eval DIR read DIR/config.json)
     validate      every problem of a Config at once, before anything is created
     save_config / load_config   config.json

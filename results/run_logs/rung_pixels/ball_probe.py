@@ -1,10 +1,10 @@
 """Throwaway probe (issue 52): does a pixel run's world model see the ball in the cup?
 
-    OMP_NUM_THREADS=1 python ball_probe.py RUN --image OUT.png
+    OMP_NUM_THREADS=1 python results/run_logs/rung_pixels/ball_probe.py RUN --image OUT.png   (from the repo root)
 
 From the run's replay: a rewarded step from each of the last 4 caught episodes and a step from each of the last 4
-missed ones (no reward in the whole episode), each after 32 steps of the filter's posterior. Saves the real frames (top) and the decoder's image of the
-posterior state (bottom), and prints the reward the head predicts at each."""
+missed ones (no reward in the whole episode), each after 32 steps of the filter's posterior. Saves the real frames
+(top) and the decoder's image of the posterior state (bottom), and prints the reward the head predicts at each."""
 import argparse
 import sys
 import torch
@@ -15,7 +15,7 @@ p = argparse.ArgumentParser()
 p.add_argument("run")
 p.add_argument("--image", required=True)
 args = p.parse_args()
-cfg, wm, _, replay = load_run(args.run)
+_, wm, _, replay = load_run(args.run)
 T = 33
 caught = [ep for ep in replay.episodes if ep["reward"].sum() > 100]
 missed = [ep for ep in replay.episodes if ep["reward"].sum() == 0]
@@ -26,8 +26,7 @@ for ep in caught[-4:]:
 for ep in missed[-4:]:
     picks.append((ep, len(ep["reward"]) // 2))                  # the middle of a miss
 batch = {k: torch.stack([ep[k][i - T + 1:i + 1] for ep, i in picks]) for k in ("obs", "action", "is_first", "reward")}
-batch["is_first"] = batch["is_first"].clone()
-batch["is_first"][:, 0] = True
+batch["is_first"][:, 0] = True   # each window starts the filter afresh (torch.stack made a copy)
 post = posterior_states(wm, batch, torch.Generator().manual_seed(0))
 with torch.no_grad():
     last = {k: v[:, -1] for k, v in post.items()}
