@@ -141,7 +141,7 @@ class Config:
 PRESETS = {
     "tiny": {},
     # `tiny_pixels`: the tiny preset from the paper's 64 x 64 RGB frames, 100K frames in 88-100 minutes beside another
-    # run on two cores (about 70 alone, estimated from the ms per update).
+    # run on two cores (alone at two threads, 75K frames took 56 minutes).
     # NOTE (not in the paper): a CNN of depth 8 (DreamerV3 32) and train_ratio 32, half the proprio one. At 32 x 32
     # cartpole's pole is a pixel wide and the model's prior lost it within 5 imagined steps; at 64 x 64 it follows it
     # for 15-20. The pixel model learns per update, not per frame (the same return after ~6,000 updates at either
