@@ -2,7 +2,7 @@
 
     Config        every hyperparameter and budget of a run, with one line of help each
     PRESETS       `tiny` (two CPU cores, minutes; the dataclass defaults), `tiny_pixels` (the same from 64 x 64
-                  images, 88-102 minutes per 100K frames beside another run, about 74 alone) and `paper`
+                  images, 88-102 minutes per 100K frames beside another run, 75 alone) and `paper`
                   (DreamerV3 sizes, GPU)
     parse_args    command line -> Config (preset < flags; --resume/--eval DIR read DIR/config.json)
     validate      every problem of a Config at once, before anything is created
@@ -142,7 +142,7 @@ class Config:
 PRESETS = {
     "tiny": {},
     # `tiny_pixels`: the tiny preset from the paper's 64 x 64 RGB frames, 100K frames in 88-102 minutes beside another
-    # run on two cores (alone at two threads, 75K frames took 56 minutes).
+    # run on two cores (75 minutes alone at two threads).
     # NOTE (not in the paper): a CNN of depth 8 (DreamerV3 32) and train_ratio 32, half the proprio one. At 32 x 32
     # cartpole's pole is a pixel wide and the model's prior lost it within 5 imagined steps; at 64 x 64 it follows it
     # for 15-20. The pixel model learns per update, not per frame (the same return after ~6,000 updates at either
